@@ -1,0 +1,240 @@
+"""One source of truth for every tunable of p2r_ros.
+
+:data:`SCORER_PARAMETERS` lists the options of the reward pipeline (:class:`ScorerConfig`), and
+:data:`NODE_PARAMETERS` the options of the ROS node only. The node declares exactly these as ROS
+parameters (with description and range), the CLIs read the same names from the node's YAML
+file (``--config``), and a test checks that ``msg_docs/`` documents each of them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+from p2r_ros.errors import ConfigError
+
+TRACKERS = ('lk', 'cotracker')
+MATCHERS = ('ncc', 'sift', 'aliked', 'disk', 'dinov2')
+ALIGNMENTS = ('auto', 'none', 'translation2d', 'similarity3d')
+REWARDS = ('goal_distance', 'goal_distance_delta', 'dtw', 'sinkhorn', 'hudor')
+POINT_DIMS = ('auto', '2d', '3d')
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """A tunable: its name, default, meaning, and the range or choices it may take."""
+
+    name: str
+    default: Any
+    description: str
+    choices: tuple[str, ...] | None = None
+    low: float | None = None
+    high: float | None = None
+    unit: str = ''
+
+    @property
+    def kind(self) -> type:
+        return type(self.default)
+
+    def validate(self, value: Any) -> Any:
+        """Return ``value`` coerced to this parameter's type, or raise :class:`ConfigError`."""
+        kind = self.kind
+        if kind is bool:
+            if not isinstance(value, bool):
+                msg = f'parameter {self.name!r} must be true or false, got {value!r}'
+                raise ConfigError(msg)
+            return value
+        if kind is int:
+            if isinstance(value, bool) or not isinstance(value, int):
+                if isinstance(value, float) and value.is_integer():
+                    value = int(value)
+                else:
+                    msg = f'parameter {self.name!r} must be an integer, got {value!r}'
+                    raise ConfigError(msg)
+        elif kind is float:
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                msg = f'parameter {self.name!r} must be a number, got {value!r}'
+                raise ConfigError(msg)
+            value = float(value)
+            if value != value:  # NaN
+                msg = f'parameter {self.name!r} must be a number, got NaN'
+                raise ConfigError(msg)
+        elif kind is str:
+            if not isinstance(value, str):
+                msg = f'parameter {self.name!r} must be a string, got {value!r}'
+                raise ConfigError(msg)
+        if self.choices is not None and value not in self.choices:
+            msg = f'parameter {self.name!r} must be one of {", ".join(self.choices)}; got {value!r}'
+            raise ConfigError(msg)
+        if self.low is not None and value < self.low:
+            msg = f'parameter {self.name!r} must be >= {self.low:g}, got {value!r}'
+            raise ConfigError(msg)
+        if self.high is not None and value > self.high:
+            msg = f'parameter {self.name!r} must be <= {self.high:g}, got {value!r}'
+            raise ConfigError(msg)
+        return value
+
+
+SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
+    ParamSpec('grid_size', 20, 'Seeds an N x N grid of points on the first demo frame.', low=2, high=100),
+    ParamSpec('tracker', 'lk', 'Point tracker backend.', choices=TRACKERS),
+    ParamSpec('matcher', 'ncc', 'Demo-to-rollout correspondence backend.', choices=MATCHERS),
+    ParamSpec('alignment', 'auto', 'Rollout-to-demo alignment: auto picks similarity3d for 3-D points '
+              'and translation2d for 2-D points.', choices=ALIGNMENTS),
+    ParamSpec('reward', 'goal_distance', 'Reward formula: the paper\'s goal distance (eq. 1) or an '
+              'ablation variant.', choices=REWARDS),
+    ParamSpec('point_dims', 'auto', 'Point dimension: auto uses 3-D when both demo and rollout have '
+              'depth and intrinsics, else 2-D.', choices=POINT_DIMS),
+    ParamSpec('use_agent_mask', True, 'Use agent masks (from the demo and the agent_mask topic) to drop '
+              'and occlude robot points; without masks the motion-onset heuristic is used.'),
+    ParamSpec('agent_mask_dilate_px', 2, 'Grows the agent mask by this many pixels.', low=0, high=50,
+              unit='px'),
+    ParamSpec('min_motion_px', 2.0, 'A demo track whose largest displacement from its start is below '
+              'this is stationary and dropped.', low=0.0, high=1000.0, unit='px'),
+    ParamSpec('min_motion_fraction', 0.25, 'A demo track is also dropped when its displacement is below '
+              'this fraction of the 90th-percentile displacement of all tracks.', low=0.0, high=1.0),
+    ParamSpec('agent_heuristic_fraction', 0.2, 'Without masks: a track that already moves in this first '
+              'fraction of the demo is taken for the agent.', low=0.0, high=1.0),
+    ParamSpec('lk_window_px', 9, 'Lucas-Kanade window side.', low=5, high=101, unit='px'),
+    ParamSpec('lk_levels', 2, 'Lucas-Kanade pyramid levels.', low=0, high=8),
+    ParamSpec('lk_fb_threshold_px', 1.0, 'Forward-backward error above which a point is marked not '
+              'visible.', low=0.01, high=100.0, unit='px'),
+    ParamSpec('match_patch_px', 15, 'Patch side used by the ncc matcher for local refinement.', low=5,
+              high=101, unit='px'),
+    ParamSpec('match_search_px', 6, 'Radius of the local refinement search of the ncc matcher.', low=0,
+              high=200, unit='px'),
+    ParamSpec('ransac_threshold_m', 0.03, 'Inlier distance of the robust 3-D similarity fit.', low=1e-4,
+              high=10.0, unit='m'),
+    ParamSpec('ransac_threshold_px', 6.0, 'Inlier distance of the robust 2-D translation fit.', low=0.1,
+              high=1000.0, unit='px'),
+    ParamSpec('min_depth_m', 0.05, 'Depth values below this are invalid.', low=0.0, high=100.0, unit='m'),
+    ParamSpec('max_depth_m', 10.0, 'Depth values above this are invalid.', low=0.01, high=1000.0,
+              unit='m'),
+    ParamSpec('max_episode_frames', 5000, 'Bound on the per-episode history kept for the dtw and '
+              'sinkhorn variants and the episode record.', low=10, high=1000000),
+    ParamSpec('sinkhorn_epsilon', 0.05, 'Entropic regularisation of the sinkhorn variant, relative to '
+              'the mean cost.', low=1e-4, high=10.0),
+    ParamSpec('device', 'auto', 'Torch device of learned backends: auto, cpu or cuda[:N].'),
+    ParamSpec('dinov2_arch', 'vits14', 'DINOv2 architecture of the dinov2 matcher.',
+              choices=('vits14', 'vitb14', 'vitl14', 'vitg14')),
+    ParamSpec('dinov2_checkpoint', '', 'Path to an official DINOv2 checkpoint (dinov2_vits14_pretrain.pth); '
+              'empty looks in the torch hub cache.'),
+    ParamSpec('cotracker_repo', '', 'Local clone of facebookresearch/co-tracker used through torch.hub.'),
+    ParamSpec('cotracker_checkpoint', '', 'Path to the CoTracker3 online checkpoint (scaled_online.pth).'),
+)
+
+NODE_PARAMETERS: tuple[ParamSpec, ...] = (
+    ParamSpec('demo_path', '', 'Demo to load at start-up: a prepared .npz, a rosbag2 bag or a video file.'),
+    ParamSpec('demo_color_topic', '/camera/color/image_raw', 'Colour topic when demo_path is a bag.'),
+    ParamSpec('demo_depth_topic', '/camera/depth/image_raw', 'Depth topic when demo_path is a bag ("" for '
+              'none).'),
+    ParamSpec('demo_camera_info_topic', '/camera/color/camera_info', 'CameraInfo topic when demo_path is '
+              'a bag.'),
+    ParamSpec('demo_agent_mask_topic', '/camera/agent_mask', 'Agent mask topic when demo_path is a bag '
+              '("" for none).'),
+    ParamSpec('use_depth', True, 'Subscribe to depth/image_raw and pair it with colour.'),
+    ParamSpec('use_agent_mask_topic', True, 'Subscribe to agent_mask and pair it with colour.'),
+    ParamSpec('sync_tolerance_s', 0.02, 'Largest stamp difference at which depth and mask pair with a '
+              'colour image.', low=0.0, high=10.0, unit='s'),
+    ParamSpec('sync_timeout_s', 0.5, 'How long a colour image waits for its depth and mask before it is '
+              'dropped.', low=0.0, high=60.0, unit='s'),
+    ParamSpec('frame_queue_size', 2, 'Frames waiting for the worker thread; newer frames push out older '
+              'ones, which are counted as dropped.', low=1, high=1000),
+    ParamSpec('publish_debug_image', False, 'Publish ~/debug_image with matched and tracked points.'),
+    ParamSpec('diagnostics_period_s', 1.0, 'Period of /diagnostics.', low=0.1, high=60.0, unit='s'),
+)
+
+
+def _spec_map(specs: tuple[ParamSpec, ...]) -> dict[str, ParamSpec]:
+    return {s.name: s for s in specs}
+
+
+SCORER_SPECS = _spec_map(SCORER_PARAMETERS)
+NODE_SPECS = _spec_map(NODE_PARAMETERS)
+ALL_SPECS = {**SCORER_SPECS, **NODE_SPECS}
+
+
+def _frozen_fields(specs: tuple[ParamSpec, ...]) -> list[tuple[str, type, Any]]:
+    return [(s.name, s.kind, field(default=s.default)) for s in specs]
+
+
+ScorerConfig = dataclasses.make_dataclass(
+    'ScorerConfig', _frozen_fields(SCORER_PARAMETERS), frozen=True,
+    namespace={'__doc__': 'The reward pipeline\'s options, validated (see SCORER_PARAMETERS).'},
+)
+ScorerConfig.__module__ = __name__
+NodeConfig = dataclasses.make_dataclass(
+    'NodeConfig', _frozen_fields(NODE_PARAMETERS), frozen=True,
+    namespace={'__doc__': 'The node-only options, validated (see NODE_PARAMETERS).'},
+)
+NodeConfig.__module__ = __name__
+
+
+def scorer_config(values: Mapping[str, Any] | None = None, **overrides: Any) -> ScorerConfig:
+    """Build a validated :class:`ScorerConfig` from ``values`` (unknown keys are refused)."""
+    merged = dict(values or {})
+    merged.update(overrides)
+    return _build(ScorerConfig, SCORER_SPECS, merged)
+
+
+def node_config(values: Mapping[str, Any] | None = None) -> NodeConfig:
+    """Build a validated :class:`NodeConfig` from ``values`` (unknown keys are refused)."""
+    return _build(NodeConfig, NODE_SPECS, dict(values or {}))
+
+
+def _build(cls: type, specs: dict[str, ParamSpec], values: dict[str, Any]) -> Any:
+    unknown = sorted(set(values) - set(specs))
+    if unknown:
+        msg = f'unknown parameter(s) {", ".join(unknown)}; known ones are listed in msg_docs/parameters.md'
+        raise ConfigError(msg)
+    return cls(**{k: specs[k].validate(v) for k, v in values.items()})
+
+
+def split_parameters(values: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Split a flat parameter mapping into scorer and node parts; unknown names are refused."""
+    unknown = sorted(set(values) - set(ALL_SPECS))
+    if unknown:
+        msg = f'unknown parameter(s) {", ".join(unknown)}; known ones are listed in msg_docs/parameters.md'
+        raise ConfigError(msg)
+    scorer = {k: v for k, v in values.items() if k in SCORER_SPECS}
+    node = {k: v for k, v in values.items() if k in NODE_SPECS}
+    return scorer, node
+
+
+def load_parameters_yaml(path: str | Path) -> dict[str, Any]:
+    """Read the node's ROS 2 params file and return its flat ``ros__parameters`` mapping.
+
+    Accepts the ROS layout (``<node name or /**>: {ros__parameters: {...}}``) and a plain mapping.
+    """
+    import yaml
+
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except OSError as err:
+        msg = f'cannot read config {path}: {err.strerror}; pass an existing YAML file to --config'
+        raise ConfigError(msg) from err
+    except yaml.YAMLError as err:
+        msg = f'config {path} is not valid YAML: {err}'
+        raise ConfigError(msg) from err
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        msg = f'config {path} must hold a mapping of parameters'
+        raise ConfigError(msg)
+    for value in data.values():
+        if isinstance(value, dict) and 'ros__parameters' in value:
+            params = value['ros__parameters'] or {}
+            if not isinstance(params, dict):
+                break
+            return dict(params)
+    if 'ros__parameters' in data:
+        return dict(data['ros__parameters'] or {})
+    return dict(data)
+
+
+def config_to_dict(config: Any) -> dict[str, Any]:
+    """Plain dict of a config dataclass (for saving next to results)."""
+    return dataclasses.asdict(config)

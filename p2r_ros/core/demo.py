@@ -1,0 +1,251 @@
+"""Demo preparation (paper Sec. 3.1): grid seed, track, keep task-relevant points, lift to 3-D.
+
+:func:`prepare_demo` turns demo frames into :class:`DemoTracks`; :func:`save_demo` and
+:func:`load_demo_npz` store it as a ``.npz`` with its parameters and the hash of its source, so
+a node starts without re-tracking.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from p2r_ros import __version__
+from p2r_ros.config import config_to_dict
+from p2r_ros.core.geometry import lift_points, valid_depth_fraction
+from p2r_ros.core.track import dilate_mask, make_tracker, mask_at, track_sequence
+from p2r_ros.core.types import DemoTracks, Frame
+from p2r_ros.errors import DemoError, InputError
+
+#: Bumped whenever the layout of a prepared demo changes; older files are refused.
+DEMO_FORMAT_VERSION = 2
+
+
+def grid_points(height: int, width: int, n: int) -> np.ndarray:
+    """``(n*n, 2) float32``: a uniform ``n x n`` grid of pixel ``(u, v)`` cell centres."""
+    us = (np.arange(n) + 0.5) * width / n
+    vs = (np.arange(n) + 0.5) * height / n
+    uu, vv = np.meshgrid(us, vs)
+    return np.stack([uu.ravel(), vv.ravel()], axis=1).astype(np.float32)
+
+
+def check_frames(frames: Sequence[Frame], what: str = 'demo') -> list[Frame]:
+    """Validate a frame sequence: at least two frames, all of one size."""
+    frames = list(frames)
+    if len(frames) == 0:
+        msg = f'the {what} has no frames; check the file and the colour topic name'
+        raise DemoError(msg)
+    if len(frames) < 2:
+        msg = f'the {what} has a single frame; a demo needs at least two frames to show motion'
+        raise DemoError(msg)
+    size = frames[0].validated().size
+    for i, f in enumerate(frames[1:], start=1):
+        if f.validated().size != size:
+            msg = (f'{what} frame {i} is {f.size[1]}x{f.size[0]} px but frame 0 is {size[1]}x{size[0]} px; '
+                   'all frames of a video must have one size')
+            raise InputError(msg)
+    return frames
+
+
+def select_task_points(
+    tracks: np.ndarray,
+    visible: np.ndarray,
+    masks: list[np.ndarray | None],
+    config: Any,
+) -> tuple[np.ndarray, dict[str, int]]:
+    """Decide which demo tracks are task-relevant object points.
+
+    Args:
+        tracks: ``(H, N, 2)`` pixels. visible: ``(H, N)`` bool.
+        masks: per-frame agent masks (``None`` where unknown).
+
+    Returns:
+        ``(N,) bool`` keep flags, and counts of what was dropped and why.
+    """
+    H, N = visible.shape
+    have_masks = config.use_agent_mask and all(m is not None for m in masks)
+    disp = np.linalg.norm(tracks - tracks[0:1], axis=2)  # (H, N)
+    max_disp = disp.max(axis=0)
+    if have_masks:
+        on_agent = np.stack([mask_at(dilate_mask(m, config.agent_mask_dilate_px), tracks[t])
+                             for t, m in enumerate(masks)])
+        agent = on_agent[0] | (on_agent.mean(axis=0) > 0.5)
+    else:
+        onset = max(1, int(round(config.agent_heuristic_fraction * (H - 1))))
+        agent = disp[: onset + 1].max(axis=0) > max(config.min_motion_px, 1.0)
+    # The goal is the last frame: a point not seen there (occluded, or re-found elsewhere) is unreliable.
+    lost = (visible.mean(axis=0) < 0.5) | ~visible[-1]
+    moving_ref = np.percentile(max_disp[~agent], 90) if (~agent).any() else 0.0
+    threshold = max(config.min_motion_px, config.min_motion_fraction * moving_ref)
+    stationary = max_disp < threshold
+    keep = ~agent & ~stationary & ~lost
+    counts = {
+        'seeded': int(N),
+        'dropped_agent': int(agent.sum()),
+        'dropped_stationary': int((stationary & ~agent).sum()),
+        'dropped_lost': int((lost & ~agent & ~stationary).sum()),
+        'kept': int(keep.sum()),
+        'agent_from_masks': int(have_masks),
+    }
+    return keep, counts
+
+
+def _fill_nan_over_time(x: np.ndarray) -> np.ndarray:
+    """Forward- then backward-fill NaN rows of ``(H, n, d)`` along time, per point."""
+    out = x.copy()
+    H = out.shape[0]
+    for t in range(1, H):
+        bad = ~np.isfinite(out[t]).all(axis=1)
+        out[t][bad] = out[t - 1][bad]
+    for t in range(H - 2, -1, -1):
+        bad = ~np.isfinite(out[t]).all(axis=1)
+        out[t][bad] = out[t + 1][bad]
+    return out
+
+
+def lift_tracks(frames: Sequence[Frame], tracks_2d: np.ndarray, config: Any) -> tuple[np.ndarray, np.ndarray]:
+    """``(H, n, 3)`` metres for ``(H, n, 2)`` pixel tracks, and ``(n,)`` which points have depth.
+
+    Points without valid depth in a frame take it from the nearest frame in time that has it.
+    """
+    H, n, _ = tracks_2d.shape
+    out = np.full((H, n, 3), np.nan)
+    for t, f in enumerate(frames):
+        if f.depth is None or f.K is None:
+            continue
+        out[t] = lift_points(f.depth, f.K, tracks_2d[t], min_depth=config.min_depth_m,
+                             max_depth=config.max_depth_m)
+    has = np.isfinite(out).all(axis=2).mean(axis=0) >= 0.5
+    return _fill_nan_over_time(out).astype(np.float32), has
+
+
+def demo_uses_3d(frames: Sequence[Frame], config: Any) -> bool:
+    """Whether to lift the demo to 3-D under ``config.point_dims``; raises on unusable depth."""
+    with_depth = all(f.has_3d for f in frames)
+    if config.point_dims == '2d':
+        return False
+    if not with_depth:
+        if config.point_dims == '3d':
+            msg = 'point_dims is 3d but the demo lacks depth or camera_info in some frames; ' \
+                  'record depth with camera_info, or use point_dims auto/2d'
+            raise DemoError(msg)
+        return False
+    fractions = [valid_depth_fraction(f.depth, min_depth=config.min_depth_m, max_depth=config.max_depth_m)
+                 for f in frames]
+    if max(fractions) == 0.0:
+        msg = ('the demo depth has no valid value (all NaN, zero or out of range); check the depth topic '
+               'and its encoding (16UC1 mm or 32FC1 m), or prepare with point_dims 2d')
+        raise DemoError(msg)
+    return True
+
+
+def prepare_demo(frames: Sequence[Frame], config: Any, *, source: dict[str, Any] | None = None) -> DemoTracks:
+    """Track an N x N grid through the demo and keep the task-relevant object points.
+
+    Args:
+        frames: the demo, in time order, all of one size.
+        config: a :class:`~p2r_ros.config.ScorerConfig`.
+        source: where the frames came from (path, sha256), stored in the metadata.
+    """
+    frames = check_frames(frames)
+    use_3d = demo_uses_3d(frames, config)
+    h, w = frames[0].size
+    seeds = grid_points(h, w, config.grid_size)
+    tracker = make_tracker(config)
+    tracks, visible = track_sequence(tracker, frames, seeds)
+    masks = [f.agent_mask for f in frames]
+    keep, counts = select_task_points(tracks, visible, masks, config)
+    tracks_3d = None
+    if use_3d and keep.any():
+        t3, has_depth = lift_tracks(frames, tracks[:, keep], config)
+        lifted = np.flatnonzero(keep)
+        counts['dropped_no_depth'] = int((~has_depth).sum())
+        keep[lifted[~has_depth]] = False
+        tracks_3d = t3[:, has_depth]
+    counts['kept'] = int(keep.sum())
+    if not keep.any():
+        msg = (f'every demo point was filtered out ({json.dumps(counts)}); the demo shows no object motion '
+               'apart from the agent. Use a demo where the object moves, lower min_motion_px, or check '
+               'the agent masks')
+        raise DemoError(msg)
+    metadata = {
+        'format_version': DEMO_FORMAT_VERSION,
+        'p2r_ros_version': __version__,
+        'params': config_to_dict(config),
+        'source': source or {},
+        'counts': counts,
+        'image_size': [int(w), int(h)],
+        'frames': len(frames),
+        'stamps_ns': [int(f.stamp_ns) for f in frames],
+        'dims': 3 if tracks_3d is not None else 2,
+        'seed_index': np.flatnonzero(keep).tolist(),
+    }
+    return DemoTracks(
+        tracks_2d=tracks[:, keep].astype(np.float32),
+        visible=visible[:, keep],
+        first_rgb=frames[0].rgb.copy(),
+        tracks_3d=tracks_3d,
+        first_agent_mask=None if frames[0].agent_mask is None else frames[0].agent_mask.copy(),
+        K=None if frames[0].K is None else np.asarray(frames[0].K, dtype=np.float64),
+        metadata=metadata,
+    )
+
+
+def save_demo(demo: DemoTracks, path: str | Path) -> Path:
+    """Write a prepared demo to ``path`` (``.npz``)."""
+    path = Path(path)
+    arrays: dict[str, np.ndarray] = {
+        'tracks_2d': demo.tracks_2d, 'visible': demo.visible, 'first_rgb': demo.first_rgb,
+        'metadata': np.frombuffer(json.dumps(demo.metadata).encode(), dtype=np.uint8),
+    }
+    if demo.tracks_3d is not None:
+        arrays['tracks_3d'] = demo.tracks_3d
+    if demo.first_agent_mask is not None:
+        arrays['first_agent_mask'] = demo.first_agent_mask
+    if demo.K is not None:
+        arrays['K'] = demo.K
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open('wb') as fh:
+        np.savez_compressed(fh, **arrays)
+    return path
+
+
+def load_demo_npz(path: str | Path) -> DemoTracks:
+    """Read a demo written by :func:`save_demo`; raise :class:`DemoError` on any problem."""
+    path = Path(path)
+    if not path.is_file():
+        msg = f'prepared demo {path} does not exist; run `p2r-demo prepare <demo> -o {path}` first'
+        raise DemoError(msg)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
+        msg = f'prepared demo {path} is unreadable ({err}); prepare it again with `p2r-demo prepare`'
+        raise DemoError(msg) from err
+    try:
+        metadata = json.loads(bytes(arrays['metadata']).decode())
+    except (KeyError, ValueError) as err:
+        msg = f'{path} is not a prepared p2r_ros demo (no metadata); prepare it with `p2r-demo prepare`'
+        raise DemoError(msg) from err
+    version = metadata.get('format_version')
+    if version != DEMO_FORMAT_VERSION:
+        msg = (f'prepared demo {path} has format version {version}, this p2r_ros ({__version__}) reads '
+               f'version {DEMO_FORMAT_VERSION}; prepare it again with `p2r-demo prepare`')
+        raise DemoError(msg)
+    for key in ('tracks_2d', 'visible', 'first_rgb'):
+        if key not in arrays:
+            msg = f'prepared demo {path} lacks {key!r}; prepare it again with `p2r-demo prepare`'
+            raise DemoError(msg)
+    demo = DemoTracks(
+        tracks_2d=arrays['tracks_2d'], visible=arrays['visible'], first_rgb=arrays['first_rgb'],
+        tracks_3d=arrays.get('tracks_3d'), first_agent_mask=arrays.get('first_agent_mask'),
+        K=arrays.get('K'), metadata=metadata,
+    )
+    if demo.num_points == 0 or demo.length < 2:
+        msg = f'prepared demo {path} holds no usable tracks; prepare it again'
+        raise DemoError(msg)
+    return demo

@@ -1,0 +1,236 @@
+"""EpisodeScorer: the one object the live node, the offline rescorer and the benchmark share.
+
+``start(first_frame)`` matches the demo's points into the rollout's first frame, aligns them and
+returns the first frame's reward; each ``step(frame)`` tracks the points into one more frame and
+returns its reward; ``end()`` returns the episode return and a record. Memory per episode is
+bounded by ``max_episode_frames`` (rewards and, for dtw/sinkhorn, one cost row per frame).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from typing import Any, Iterable
+
+import numpy as np
+
+from p2r_ros.core.align import Alignment, fit_alignment, resolve_alignment
+from p2r_ros.core.geometry import lift_points, valid_depth_fraction
+from p2r_ros.core.match import PointMatcher, make_matcher
+from p2r_ros.core.reward import episode_return, make_reward
+from p2r_ros.core.track import PointTracker, make_tracker
+from p2r_ros.core.types import DemoTracks, EpisodeRecord, Frame
+from p2r_ros.errors import ConfigError, EpisodeStateError, InputError
+
+
+@dataclass
+class StartResult:
+    """What ``start`` found.
+
+    Attributes:
+        reward: the first frame's reward.
+        matched_points: ``(n, 2)`` pixels in the rollout's first frame.
+        confidence: ``(n,)`` match confidence in [0, 1].
+        aligned_points: ``(n, d)`` first-frame points after alignment (px or m).
+        alignment: the fitted transform.
+        dims: 2 or 3.
+    """
+
+    reward: float
+    matched_points: np.ndarray
+    confidence: np.ndarray
+    aligned_points: np.ndarray
+    alignment: Alignment
+    dims: int
+
+
+class EpisodeScorer:
+    """Scores rollouts against one prepared demo, one frame at a time."""
+
+    def __init__(self, demo: DemoTracks, config: Any, *, tracker: PointTracker | None = None,
+                 matcher: PointMatcher | None = None) -> None:
+        if demo.num_points == 0:
+            msg = 'the demo has no kept points; prepare it again from a demo where the object moves'
+            raise InputError(msg)
+        self.demo = demo
+        self.config = config
+        self.matcher = matcher if matcher is not None else make_matcher(config)
+        self._tracker_given = tracker
+        self._active = False
+        self._reset()
+
+    # -- state -----------------------------------------------------------------
+    def _reset(self) -> None:
+        self._active = False
+        self._size: tuple[int, int] | None = None
+        self._dims = 2
+        self._alignment: Alignment | None = None
+        self._used: np.ndarray | None = None
+        self._reward = None
+        self._prev_3d: np.ndarray | None = None
+        self._last_reward = 0.0
+        self._matched = np.zeros((0, 2), np.float32)
+        self._confidence = np.zeros(0, np.float32)
+        self.points_2d = np.zeros((0, 2), np.float32)
+        self.visible = np.zeros(0, bool)
+        limit = int(self.config.max_episode_frames)
+        self._rewards: deque[float] = deque(maxlen=limit)
+        self._stamps: deque[int] = deque(maxlen=limit)
+        self._count = 0
+
+    @property
+    def active(self) -> bool:
+        return self._active
+
+    @property
+    def frames_scored(self) -> int:
+        return self._count
+
+    def dims_for(self, frame: Frame) -> int:
+        """The point dimension an episode starting on ``frame`` will use."""
+        mode = self.config.point_dims
+        if mode == '2d':
+            return 2
+        both = self.demo.has_3d and frame.has_3d
+        if mode == '3d' and not both:
+            what = 'the demo was prepared without depth' if not self.demo.has_3d else \
+                'the rollout frame lacks depth or camera_info'
+            msg = f'point_dims is 3d but {what}; provide depth and camera_info, or use point_dims auto/2d'
+            raise InputError(msg)
+        return 3 if both else 2
+
+    # -- episode ---------------------------------------------------------------
+    def start(self, first_frame: Frame) -> StartResult:
+        """Match, align, start tracking; returns the first frame's reward and what was matched."""
+        if self._active:
+            msg = 'an episode is already running; end it before starting another'
+            raise EpisodeStateError(msg)
+        frame = first_frame.validated()
+        dims = self.dims_for(frame)
+        if dims == 3 and valid_depth_fraction(frame.depth, min_depth=self.config.min_depth_m,
+                                              max_depth=self.config.max_depth_m) == 0.0:
+            msg = ('the first frame\'s depth has no valid value (all NaN, zero or out of range); '
+                   'check the depth stream, or use point_dims 2d')
+            raise InputError(msg)
+        alignment_name = resolve_alignment(self.config.alignment, dims)
+        demo_first = self.demo.tracks_2d[0]
+        result = self.matcher.match(self.demo.first_rgb, demo_first, frame.rgb,
+                                    demo_mask=self.demo.first_agent_mask, rollout_mask=frame.agent_mask)
+        matched = np.asarray(result.points, np.float32)
+        h, w = frame.size
+        matched[:, 0] = np.clip(matched[:, 0], 0, w - 1)
+        matched[:, 1] = np.clip(matched[:, 1], 0, h - 1)
+        if dims == 3:
+            x0 = lift_points(frame.depth, frame.K, matched, min_depth=self.config.min_depth_m,
+                             max_depth=self.config.max_depth_m)
+        else:
+            x0 = matched.astype(np.float64)
+        alignment = fit_alignment(alignment_name, x0, self.demo.tracks(dims)[0].astype(np.float64),
+                                  config=self.config, confidence=result.confidence)
+        used = alignment.inliers.copy()
+        if used.sum() < min(3, len(used)):
+            used = np.isfinite(x0).all(axis=1)
+        tracker = self._tracker_given if self._tracker_given is not None else make_tracker(self.config)
+        tracker.start(frame, matched)
+        self._tracker = tracker
+        self._reward = make_reward(self.config.reward, self.demo.tracks(dims)[:, used],
+                                   epsilon=self.config.sinkhorn_epsilon,
+                                   max_frames=self.config.max_episode_frames)
+        self._active = True
+        self._size = frame.size
+        self._dims = dims
+        self._alignment = alignment
+        self._used = used
+        self._prev_3d = x0 if dims == 3 else None
+        self._matched = matched
+        self._confidence = np.asarray(result.confidence, np.float32)
+        self.points_2d = matched.copy()
+        self.visible = np.ones(len(matched), bool)
+        reward = self._score(x0, frame.stamp_ns)
+        return StartResult(reward, matched, self._confidence, alignment.apply(x0), alignment, dims)
+
+    def step(self, frame: Frame) -> float:
+        """Track into ``frame`` and return its reward."""
+        if not self._active:
+            msg = 'no episode is running; call start(first_frame) first'
+            raise EpisodeStateError(msg)
+        frame = frame.validated()
+        if frame.size != self._size:
+            msg = (f'frame size changed from {self._size[1]}x{self._size[0]} to {frame.size[1]}x{frame.size[0]} px '
+                   'mid-episode; end the episode and start a new one at the new size')
+            raise InputError(msg)
+        if self._dims == 3 and not frame.has_3d:
+            msg = 'this episode uses 3-D points but the frame lacks depth or camera_info; keep depth on, ' \
+                  'or start the episode with point_dims 2d'
+            raise InputError(msg)
+        step = self._tracker.step(frame)
+        self.points_2d, self.visible = step.points, step.visible
+        if self._dims == 3:
+            x = lift_points(frame.depth, frame.K, step.points, min_depth=self.config.min_depth_m,
+                            max_depth=self.config.max_depth_m)
+            bad = ~np.isfinite(x).all(axis=1)
+            x[bad] = self._prev_3d[bad]  # hold the last valid 3-D position through depth holes
+            self._prev_3d = x
+        else:
+            x = step.points.astype(np.float64)
+        return self._score(x, frame.stamp_ns)
+
+    def _score(self, x: np.ndarray, stamp_ns: int) -> float:
+        aligned = self._alignment.apply(x)
+        r = float(self._reward.step(aligned[self._used]))
+        if not np.isfinite(r):
+            r = self._last_reward  # no usable point this frame: hold the last reward
+        self._last_reward = r
+        self._rewards.append(r)
+        self._stamps.append(int(stamp_ns))
+        self._count += 1
+        return r
+
+    def end(self) -> EpisodeRecord:
+        """Finish the episode: its return (sum of rewards / length) and a record; resets the scorer."""
+        if not self._active:
+            msg = 'no episode is running; start one before ending it'
+            raise EpisodeStateError(msg)
+        rewards = np.array(self._rewards, dtype=np.float64)
+        record = EpisodeRecord(
+            rewards=rewards,
+            stamps_ns=np.array(self._stamps, dtype=np.int64),
+            episode_return=episode_return(rewards),
+            dims=self._dims,
+            num_points=int(self._used.sum()),
+            matched_points=self._matched,
+            match_confidence=self._confidence,
+            inliers=self._used,
+            alignment=self._alignment.as_dict(),
+            truncated=self._count > len(rewards),
+        )
+        self._reset()
+        return record
+
+    def abort(self) -> None:
+        """Drop a running episode without a record."""
+        self._reset()
+
+    def score(self, frames: Iterable[Frame]) -> EpisodeRecord:
+        """Score a whole rollout: ``start`` on the first frame, ``step`` on the rest, ``end``."""
+        it = iter(frames)
+        try:
+            first = next(it)
+        except StopIteration:
+            msg = 'the rollout has no frames; check the file and the colour topic name'
+            raise InputError(msg) from None
+        self.start(first)
+        try:
+            for frame in it:
+                self.step(frame)
+        except BaseException:
+            self.abort()
+            raise
+        return self.end()
+
+
+def check_config_against_demo(demo: DemoTracks, config: Any) -> None:
+    """Refuse a config that cannot work with ``demo`` (3-D forced on a 2-D demo)."""
+    if config.point_dims == '3d' and not demo.has_3d:
+        msg = 'point_dims is 3d but the demo was prepared without depth; prepare it from an RGB-D source'
+        raise ConfigError(msg)

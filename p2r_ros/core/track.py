@@ -1,0 +1,268 @@
+"""Point trackers behind one small interface, chosen by name.
+
+A tracker is online: :meth:`PointTracker.start` gives it the first frame and the points to
+follow, then each :meth:`PointTracker.step` takes one frame and returns the points' positions in
+it. The default, :class:`LucasKanadeTracker`, is OpenCV's pyramidal Lucas-Kanade with a
+forward-backward check; it runs on the CPU in well under a millisecond per frame at 128x128.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable, Protocol
+
+import cv2
+import numpy as np
+
+from p2r_ros.core.types import Frame
+from p2r_ros.errors import BackendError, InputError
+
+
+@dataclass
+class TrackStep:
+    """Tracker output for one frame.
+
+    Attributes:
+        points: ``(n, 2) float32`` pixel ``(u, v)``; occluded points carry an estimate.
+        visible: ``(n,) bool`` True where the tracker saw the point itself.
+    """
+
+    points: np.ndarray
+    visible: np.ndarray
+
+
+class PointTracker(Protocol):
+    """Online point tracker: one frame in, the points' positions in that frame out."""
+
+    name: str
+    #: How many frames the reported positions lag behind the newest frame (0 for LK).
+    latency_frames: int
+
+    def start(self, frame: Frame, points: np.ndarray) -> None:
+        """Begin tracking ``points`` ``(n, 2)`` pixels, given in ``frame``."""
+
+    def step(self, frame: Frame) -> TrackStep:
+        """Track into the next frame."""
+
+
+def to_gray(rgb: np.ndarray) -> np.ndarray:
+    """``(H, W, 3) uint8`` RGB to ``(H, W) uint8`` gray."""
+    return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+
+
+def mask_at(mask: np.ndarray | None, points: np.ndarray) -> np.ndarray:
+    """``(n,) bool``: is each ``(u, v)`` point on a True pixel of ``mask``? False without a mask."""
+    n = len(points)
+    if mask is None or n == 0:
+        return np.zeros(n, dtype=bool)
+    h, w = mask.shape
+    finite = np.isfinite(points).all(axis=1)
+    u = np.clip(np.rint(np.where(finite, points[:, 0], 0)).astype(int), 0, w - 1)
+    v = np.clip(np.rint(np.where(finite, points[:, 1], 0)).astype(int), 0, h - 1)
+    return mask[v, u] & finite
+
+
+def dilate_mask(mask: np.ndarray | None, pixels: int) -> np.ndarray | None:
+    """Grow a bool mask by ``pixels``; ``None`` passes through."""
+    if mask is None or pixels <= 0:
+        return mask
+    k = 2 * pixels + 1
+    return cv2.dilate(mask.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+
+
+def propagate_hidden(
+    prev: np.ndarray, new: np.ndarray, visible: np.ndarray, anchor: np.ndarray, k: int = 4
+) -> np.ndarray:
+    """Move hidden points with the mean motion of their ``k`` nearest visible neighbours.
+
+    Args:
+        prev: ``(n, 2)`` positions in the previous frame.
+        new: ``(n, 2)`` tracker positions in this frame (trusted where ``visible``).
+        visible: ``(n,) bool``.
+        anchor: ``(n, 2)`` positions in which neighbourhood is measured (the first frame's layout,
+            so that neighbours stay those on the same part of the object).
+
+    Returns:
+        ``(n, 2)``: ``new`` where visible, else ``prev`` plus the neighbours' displacement
+        (``prev`` unchanged when nothing is visible).
+    """
+    out = new.copy()
+    hidden = ~visible
+    if not hidden.any():
+        return out
+    vis_idx = np.flatnonzero(visible)
+    if len(vis_idx) == 0:
+        out[hidden] = prev[hidden]
+        return out
+    disp = new[vis_idx] - prev[vis_idx]
+    d2 = ((anchor[hidden][:, None, :] - anchor[vis_idx][None, :, :]) ** 2).sum(-1)
+    kk = min(k, len(vis_idx))
+    nearest = np.argpartition(d2, kk - 1, axis=1)[:, :kk]
+    weights = 1.0 / (np.take_along_axis(d2, nearest, axis=1) + 1.0)
+    weights /= weights.sum(axis=1, keepdims=True)
+    out[hidden] = prev[hidden] + (disp[nearest] * weights[..., None]).sum(axis=1)
+    return out
+
+
+class LucasKanadeTracker:
+    """Pyramidal Lucas-Kanade with a forward-backward check (OpenCV), online and CPU-only.
+
+    A point is visible when both directions converge, the round trip returns within
+    ``fb_threshold_px``, it stays inside the image, and (when the frame carries an agent mask)
+    it is not on the agent. Hidden points follow their visible neighbours
+    (:func:`propagate_hidden`) and are picked up again by Lucas-Kanade once they are clear.
+    """
+
+    name = 'lk'
+    latency_frames = 0
+
+    def __init__(
+        self,
+        *,
+        window_px: int = 15,
+        levels: int = 3,
+        fb_threshold_px: float = 1.0,
+        agent_mask_dilate_px: int = 2,
+        use_agent_mask: bool = True,
+        appearance_threshold: float = 0.5,
+    ) -> None:
+        self.window = (int(window_px), int(window_px))
+        self.levels = int(levels)
+        self.fb_threshold = float(fb_threshold_px)
+        self.mask_dilate = int(agent_mask_dilate_px)
+        self.use_agent_mask = use_agent_mask
+        self.criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+        self.appearance_patch = 9
+        self.appearance_threshold = float(appearance_threshold)
+        self._prev_gray: np.ndarray | None = None
+        self._points: np.ndarray | None = None
+        self._anchor: np.ndarray | None = None
+        self._ref: np.ndarray | None = None
+
+    def start(self, frame: Frame, points: np.ndarray) -> None:
+        pts = np.asarray(points, dtype=np.float32).reshape(-1, 2)
+        self._prev_gray = to_gray(frame.rgb)
+        self._points = pts.copy()
+        self._anchor = pts.copy()
+        self._ref = _patches(self._prev_gray, pts, self.appearance_patch)
+
+    def step(self, frame: Frame) -> TrackStep:
+        if self._prev_gray is None or self._points is None or self._anchor is None:
+            msg = 'tracker stepped before start(); call start(first_frame, points) first'
+            raise InputError(msg)
+        gray = to_gray(frame.rgb)
+        if gray.shape != self._prev_gray.shape:
+            msg = (f'frame size changed from {self._prev_gray.shape[1]}x{self._prev_gray.shape[0]} to '
+                   f'{gray.shape[1]}x{gray.shape[0]} px during tracking; end the episode and start a new one')
+            raise InputError(msg)
+        prev = self._points
+        if len(prev) == 0:
+            self._prev_gray = gray
+            return TrackStep(prev.copy(), np.zeros(0, dtype=bool))
+        p0 = prev.reshape(-1, 1, 2)
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(
+            self._prev_gray, gray, p0, None, winSize=self.window, maxLevel=self.levels,
+            criteria=self.criteria)
+        p0r, st2, _ = cv2.calcOpticalFlowPyrLK(
+            gray, self._prev_gray, p1, None, winSize=self.window, maxLevel=self.levels,
+            criteria=self.criteria)
+        new = p1.reshape(-1, 2)
+        fb = np.linalg.norm(p0r.reshape(-1, 2) - prev, axis=1)
+        h, w = gray.shape
+        inside = (new[:, 0] >= 0) & (new[:, 0] <= w - 1) & (new[:, 1] >= 0) & (new[:, 1] <= h - 1)
+        visible = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < self.fb_threshold) & inside
+        visible &= np.isfinite(new).all(axis=1)
+        if self.appearance_threshold > -1.0 and visible.any():
+            # Drift check: a point dragged off its surface (by an object edge or the agent) no
+            # longer looks like it did in the first frame.
+            idx = np.flatnonzero(visible)
+            ncc = _patch_ncc(self._ref[idx], _patches(gray, new[idx], self.appearance_patch))
+            visible[idx[ncc < self.appearance_threshold]] = False
+        if self.use_agent_mask and frame.agent_mask is not None:
+            # A point whose LK window overlaps the agent is dragged by it: hide it.
+            reach = self.mask_dilate + self.window[0] // 2
+            visible &= ~mask_at(dilate_mask(frame.agent_mask, reach), new)
+        new = np.where(np.isfinite(new), new, prev)
+        out = propagate_hidden(prev, new, visible, self._anchor).astype(np.float32)
+        out[:, 0] = np.clip(out[:, 0], 0, w - 1)
+        out[:, 1] = np.clip(out[:, 1], 0, h - 1)
+        self._prev_gray = gray
+        self._points = out
+        return TrackStep(out.copy(), visible)
+
+
+def _patches(gray: np.ndarray, points: np.ndarray, size: int) -> np.ndarray:
+    """``(n, size, size) float32`` sub-pixel patches of ``gray`` centred on ``points``."""
+    img = gray.astype(np.float32)
+    out = np.empty((len(points), size, size), np.float32)
+    for i, (u, v) in enumerate(np.asarray(points, np.float32)):
+        out[i] = cv2.getRectSubPix(img, (size, size), (float(u), float(v)))
+    return out
+
+
+def _patch_ncc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``(n,)`` normalized cross-correlation of corresponding patches; 1 for two flat patches."""
+    a = a.reshape(len(a), -1)
+    b = b.reshape(len(b), -1)
+    a = a - a.mean(axis=1, keepdims=True)
+    b = b - b.mean(axis=1, keepdims=True)
+    na, nb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
+    flat = (na < 1e-3) & (nb < 1e-3)
+    ncc = (a * b).sum(axis=1) / np.maximum(na * nb, 1e-6)
+    return np.where(flat, 1.0, ncc)
+
+
+def _make_lk(config: Any) -> PointTracker:
+    return LucasKanadeTracker(
+        window_px=config.lk_window_px, levels=config.lk_levels,
+        fb_threshold_px=config.lk_fb_threshold_px,
+        agent_mask_dilate_px=config.agent_mask_dilate_px, use_agent_mask=config.use_agent_mask)
+
+
+def _make_cotracker(config: Any) -> PointTracker:
+    from p2r_ros.backends.cotracker import CoTrackerOnline
+
+    return CoTrackerOnline.from_config(config)
+
+
+TRACKER_FACTORIES: dict[str, Callable[[Any], PointTracker]] = {
+    'lk': _make_lk,
+    'cotracker': _make_cotracker,
+}
+
+
+def make_tracker(config: Any) -> PointTracker:
+    """A new tracker named by ``config.tracker`` (see :data:`TRACKER_FACTORIES`)."""
+    try:
+        factory = TRACKER_FACTORIES[config.tracker]
+    except KeyError:
+        msg = f'unknown tracker {config.tracker!r}; choose one of {", ".join(TRACKER_FACTORIES)}'
+        raise BackendError(msg) from None
+    return factory(config)
+
+
+def track_sequence(
+    tracker: PointTracker, frames: list[Frame], points: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Track ``points`` from ``frames[0]`` through all frames.
+
+    Returns:
+        ``(T, n, 2) float32`` pixels and ``(T, n) bool`` visibility (frame 0 is the seed, visible).
+    """
+    pts = np.asarray(points, dtype=np.float32)
+    tracker.start(frames[0], pts)
+    out = [pts.copy()]
+    vis = [np.ones(len(pts), dtype=bool)]
+    if frames[0].agent_mask is not None:
+        vis[0] = ~mask_at(frames[0].agent_mask, pts)
+    for frame in frames[1:]:
+        step = tracker.step(frame)
+        out.append(step.points)
+        vis.append(step.visible)
+    flush = getattr(tracker, 'flush', None)
+    if callable(flush):
+        final = flush()
+        if final is not None:
+            out_arr, vis_arr = final
+            return out_arr, vis_arr
+    return np.stack(out), np.stack(vis)
