@@ -12,12 +12,13 @@ import zipfile
 from pathlib import Path
 from typing import Any, Sequence
 
+import cv2
 import numpy as np
 
 from p2r_ros import __version__
 from p2r_ros.config import config_to_dict
 from p2r_ros.core.geometry import lift_points, valid_depth_fraction
-from p2r_ros.core.track import dilate_mask, make_tracker, mask_at, track_sequence
+from p2r_ros.core.track import dilate_mask, make_tracker, mask_at, sample_image, to_gray, track_sequence
 from p2r_ros.core.types import DemoTracks, Frame
 from p2r_ros.errors import DemoError, InputError
 
@@ -51,17 +52,35 @@ def check_frames(frames: Sequence[Frame], what: str = 'demo') -> list[Frame]:
     return frames
 
 
+def unchanged_at_seeds(first_rgb: np.ndarray, last_rgb: np.ndarray, seeds: np.ndarray, *,
+                       patch: int = 7, threshold: float = 8.0) -> np.ndarray:
+    """``(N,) bool``: the image around each seed looks the same in the last frame as in the first.
+
+    Change detection that does not depend on tracking: a point that truly stayed put still
+    shows its patch at its seed position at the end, even when the tracker drifted off it
+    (dragged by the agent passing over, or by a moving edge next to it).
+    """
+    g0 = to_gray(first_rgb).astype(np.float32)
+    g1 = to_gray(last_rgb).astype(np.float32)
+    diff = cv2.blur(np.abs(g0 - g1), (patch, patch))
+    return sample_image(diff, seeds) < threshold
+
+
 def select_task_points(
     tracks: np.ndarray,
     visible: np.ndarray,
     masks: list[np.ndarray | None],
     config: Any,
+    *,
+    first_rgb: np.ndarray | None = None,
+    last_rgb: np.ndarray | None = None,
 ) -> tuple[np.ndarray, dict[str, int]]:
     """Decide which demo tracks are task-relevant object points.
 
     Args:
         tracks: ``(H, N, 2)`` pixels. visible: ``(H, N)`` bool.
         masks: per-frame agent masks (``None`` where unknown).
+        first_rgb, last_rgb: first and last demo frames for change detection at the seeds.
 
     Returns:
         ``(N,) bool`` keep flags, and counts of what was dropped and why.
@@ -73,15 +92,17 @@ def select_task_points(
     if have_masks:
         on_agent = np.stack([mask_at(dilate_mask(m, config.agent_mask_dilate_px), tracks[t])
                              for t, m in enumerate(masks)])
-        agent = on_agent[0] | (on_agent.mean(axis=0) > 0.5)
+        agent = on_agent[0] | on_agent[-1] | (on_agent.mean(axis=0) > 0.5)
     else:
         onset = max(1, int(round(config.agent_heuristic_fraction * (H - 1))))
         agent = disp[: onset + 1].max(axis=0) > max(config.min_motion_px, 1.0)
     # The goal is the last frame: a point not seen there (occluded, or re-found elsewhere) is unreliable.
-    lost = (visible.mean(axis=0) < 0.5) | ~visible[-1]
+    lost = (visible.mean(axis=0) < 0.5) | ~visible[-max(1, H // 5):].any(axis=0)
     moving_ref = np.percentile(max_disp[~agent], 90) if (~agent).any() else 0.0
     threshold = max(config.min_motion_px, config.min_motion_fraction * moving_ref)
     stationary = max_disp < threshold
+    if first_rgb is not None and last_rgb is not None:
+        stationary |= unchanged_at_seeds(first_rgb, last_rgb, tracks[0])
     keep = ~agent & ~stationary & ~lost
     counts = {
         'seeded': int(N),
@@ -158,7 +179,8 @@ def prepare_demo(frames: Sequence[Frame], config: Any, *, source: dict[str, Any]
     tracker = make_tracker(config)
     tracks, visible = track_sequence(tracker, frames, seeds)
     masks = [f.agent_mask for f in frames]
-    keep, counts = select_task_points(tracks, visible, masks, config)
+    keep, counts = select_task_points(tracks, visible, masks, config, first_rgb=frames[0].rgb,
+                                      last_rgb=frames[-1].rgb)
     tracks_3d = None
     if use_3d and keep.any():
         t3, has_depth = lift_tracks(frames, tracks[:, keep], config)

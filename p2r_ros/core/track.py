@@ -133,6 +133,7 @@ class LucasKanadeTracker:
         self.use_agent_mask = use_agent_mask
         self.criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
         self.appearance_patch = 9
+        self.max_agent_share = 0.25
         self.appearance_threshold = float(appearance_threshold)
         self._prev_gray: np.ndarray | None = None
         self._points: np.ndarray | None = None
@@ -145,6 +146,8 @@ class LucasKanadeTracker:
         self._points = pts.copy()
         self._anchor = pts.copy()
         self._ref = _patches(self._prev_gray, pts, self.appearance_patch)
+        # NCC of nearly flat patches is noise: check appearance only where there is texture.
+        self._textured = self._ref.reshape(len(pts), -1).std(axis=1) > 6.0
 
     def step(self, frame: Frame) -> TrackStep:
         if self._prev_gray is None or self._points is None or self._anchor is None:
@@ -175,13 +178,14 @@ class LucasKanadeTracker:
         if self.appearance_threshold > -1.0 and visible.any():
             # Drift check: a point dragged off its surface (by an object edge or the agent) no
             # longer looks like it did in the first frame.
-            idx = np.flatnonzero(visible)
+            idx = np.flatnonzero(visible & self._textured)
             ncc = _patch_ncc(self._ref[idx], _patches(gray, new[idx], self.appearance_patch))
             visible[idx[ncc < self.appearance_threshold]] = False
         if self.use_agent_mask and frame.agent_mask is not None:
-            # A point whose LK window overlaps the agent is dragged by it: hide it.
-            reach = self.mask_dilate + self.window[0] // 2
-            visible &= ~mask_at(dilate_mask(frame.agent_mask, reach), new)
+            # A point on the agent, or whose LK window is largely agent (it would be dragged), is hidden.
+            mask = dilate_mask(frame.agent_mask, self.mask_dilate)
+            share = cv2.blur(mask.astype(np.float32), self.window)
+            visible &= ~mask_at(mask, new) & (sample_image(share, new) < self.max_agent_share)
         new = np.where(np.isfinite(new), new, prev)
         out = propagate_hidden(prev, new, visible, self._anchor).astype(np.float32)
         out[:, 0] = np.clip(out[:, 0], 0, w - 1)
@@ -189,6 +193,14 @@ class LucasKanadeTracker:
         self._prev_gray = gray
         self._points = out
         return TrackStep(out.copy(), visible)
+
+
+def sample_image(img: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Nearest-pixel values of ``img`` at ``(u, v)`` points (clipped to the image)."""
+    h, w = img.shape[:2]
+    u = np.clip(np.rint(points[:, 0]).astype(int), 0, w - 1)
+    v = np.clip(np.rint(points[:, 1]).astype(int), 0, h - 1)
+    return img[v, u]
 
 
 def _patches(gray: np.ndarray, points: np.ndarray, size: int) -> np.ndarray:

@@ -1,0 +1,377 @@
+"""Reading frames out of rosbag2 bags (MCAP or SQLite), and writing reward topics into bags.
+
+Reading uses ``rosbags`` (no ROS install needed). Colour images drive the frames; depth, agent
+mask and camera_info are paired to each colour image by header stamp within a tolerance. What
+is wrong with a bag is reported naming the bag and the topic: a missing colour topic, or a bag
+that cannot be opened, raises :class:`BagError`; a missing or unusable optional topic (depth,
+mask, camera_info) is recorded in :attr:`BagFrameReader.problems` and the frames are read
+without it; a bag truncated part-way yields every frame that could be read, then raises.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+
+from p2r_ros.core.types import Frame
+from p2r_ros.errors import BagError, InputError
+from p2r_ros.io import images
+
+IMAGE_TYPE = 'sensor_msgs/msg/Image'
+COMPRESSED_TYPE = 'sensor_msgs/msg/CompressedImage'
+INFO_TYPE = 'sensor_msgs/msg/CameraInfo'
+
+
+@dataclass(frozen=True)
+class BagTopics:
+    """Topic names of a camera in a bag ("" turns an optional one off)."""
+
+    color: str = '/camera/color/image_raw'
+    depth: str = '/camera/depth/image_raw'
+    camera_info: str = '/camera/color/camera_info'
+    agent_mask: str = '/camera/agent_mask'
+
+
+def typestore() -> Any:
+    """The ROS 2 Jazzy message types of rosbags."""
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def is_bag(path: str | Path) -> bool:
+    """A rosbag2 directory (with ``metadata.yaml``) or a bare ``.mcap`` file."""
+    p = Path(path)
+    return (p.is_dir() and (p / 'metadata.yaml').is_file()) or (p.is_file() and p.suffix == '.mcap')
+
+
+def find_bags(paths: Sequence[str | Path]) -> list[Path]:
+    """Expand each path: a bag stays, a folder contributes the bags below it (sorted)."""
+    out: list[Path] = []
+    for raw in paths:
+        p = Path(raw)
+        if is_bag(p):
+            out.append(p)
+        elif p.is_dir():
+            found = sorted({m.parent for m in p.rglob('metadata.yaml')})
+            if not found:
+                msg = f'{p} is neither a rosbag2 bag nor a folder holding bags (no metadata.yaml below it)'
+                raise BagError(msg)
+            out.extend(found)
+        else:
+            msg = f'{p} does not exist; pass rosbag2 bag directories or folders of bags'
+            raise BagError(msg)
+    return out
+
+
+def bag_metadata(path: str | Path) -> dict[str, Any]:
+    """The bag's ``metadata.yaml`` ``rosbag2_bagfile_information`` mapping ({} for a bare .mcap)."""
+    import yaml
+
+    p = Path(path)
+    meta = p / 'metadata.yaml'
+    if not meta.is_file():
+        return {}
+    try:
+        data = yaml.safe_load(meta.read_text()) or {}
+    except yaml.YAMLError as err:
+        msg = f'bag {p}: metadata.yaml is not valid YAML ({err})'
+        raise BagError(msg) from err
+    return data.get('rosbag2_bagfile_information', {}) or {}
+
+
+def bag_custom_data(path: str | Path) -> dict[str, str]:
+    """``custom_data`` of the bag's metadata (the sim recorder stores its episode parameters there)."""
+    return dict(bag_metadata(path).get('custom_data') or {})
+
+
+def source_hash(path: str | Path) -> str:
+    """sha256 over a file, or over the storage files of a bag directory (names and bytes)."""
+    p = Path(path)
+    h = hashlib.sha256()
+    files = [p] if p.is_file() else sorted(f for f in p.iterdir() if f.is_file() and f.suffix in ('.mcap', '.db3'))
+    for f in files:
+        h.update(f.name.encode())
+        with f.open('rb') as fh:
+            for chunk in iter(lambda: fh.read(1 << 20), b''):
+                h.update(chunk)
+    return h.hexdigest()
+
+
+def _stamp_ns(msg: Any, fallback: int) -> int:
+    header = getattr(msg, 'header', None)
+    if header is None:
+        return fallback
+    st = header.stamp
+    ns = int(st.sec) * 1_000_000_000 + int(st.nanosec)
+    return ns if ns > 0 else fallback
+
+
+class BagFrameReader:
+    """Frames of one camera in a bag, paired by stamp.
+
+    Use as a context manager; :meth:`frames` is a generator. :attr:`problems` collects
+    messages about optional topics that are missing or unusable.
+    """
+
+    def __init__(self, path: str | Path, topics: BagTopics = BagTopics(), *, tolerance_s: float = 0.02,
+                 use_depth: bool = True, use_agent_mask: bool = True) -> None:
+        self.path = Path(path)
+        self.topics = topics
+        self.tolerance_ns = int(tolerance_s * 1e9)
+        self.use_depth = use_depth and bool(topics.depth)
+        self.use_mask = use_agent_mask and bool(topics.agent_mask)
+        self.problems: list[str] = []
+        self._reader: Any = None
+        self.frame_count = 0
+
+    def __enter__(self) -> BagFrameReader:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def open(self) -> None:
+        from rosbags.highlevel import AnyReader
+
+        if not self.path.exists():
+            msg = f'bag {self.path} does not exist'
+            raise BagError(msg)
+        try:
+            self._reader = AnyReader([self.path], default_typestore=typestore())
+            self._reader.open()
+        except Exception as err:  # rosbags raises several unrelated types for broken bags
+            self._reader = None
+            msg = f'bag {self.path} cannot be opened ({type(err).__name__}: {err}); it is corrupt or truncated'
+            raise BagError(msg) from err
+
+    def close(self) -> None:
+        if self._reader is not None:
+            self._reader.close()
+            self._reader = None
+
+    def _problem(self, text: str) -> None:
+        line = f'bag {self.path}: {text}'
+        if line not in self.problems:
+            self.problems.append(line)
+
+    def _connections(self, topic: str) -> list[Any]:
+        return [c for c in self._reader.connections if c.topic == topic]
+
+    @property
+    def topic_names(self) -> list[str]:
+        return sorted({c.topic for c in self._reader.connections})
+
+    def frames(self) -> Iterator[Frame]:
+        """Yield paired frames in colour-stamp order."""
+        if self._reader is None:
+            self.open()
+        t = self.topics
+        color = self._connections(t.color)
+        if not color:
+            msg = (f'bag {self.path} has no topic {t.color}; its topics are {", ".join(self.topic_names) or "none"}. '
+                   'Pass the colour topic with --color-topic')
+            raise BagError(msg)
+        if color[0].msgtype not in (IMAGE_TYPE, COMPRESSED_TYPE):
+            msg = f'bag {self.path}: topic {t.color} is {color[0].msgtype}, expected sensor_msgs/msg/Image or CompressedImage'
+            raise BagError(msg)
+        wanted = list(color)
+        depth = self._connections(t.depth) if self.use_depth else []
+        mask = self._connections(t.agent_mask) if self.use_mask else []
+        info = self._connections(t.camera_info) if t.camera_info else []
+        if self.use_depth and not depth:
+            self._problem(f'no depth topic {t.depth}; frames are read without depth (2-D points)')
+        if self.use_mask and not mask:
+            self._problem(f'no agent mask topic {t.agent_mask}; frames are read without masks')
+        if depth and not info:
+            self._problem(f'depth on {t.depth} but no camera_info on {t.camera_info}; depth cannot be '
+                          'lifted to 3-D without intrinsics and is ignored')
+            depth = []
+        wanted += depth + mask + info
+        roles = {c.id: role for role, conns in (('color', color), ('depth', depth), ('mask', mask), ('info', info))
+                 for c in conns}
+        pending: deque[tuple[int, np.ndarray]] = deque()
+        buffers: dict[str, deque[tuple[int, Any]]] = {'depth': deque(maxlen=64), 'mask': deque(maxlen=64)}
+        latest = {'depth': -1, 'mask': -1}
+        K: np.ndarray | None = None
+        tol = self.tolerance_ns
+
+        def ready(stamp: int) -> bool:
+            return all(latest[r] > stamp + tol for r, on in (('depth', bool(depth)), ('mask', bool(mask))) if on)
+
+        def pair(stamp: int, rgb: np.ndarray) -> Frame:
+            frame = Frame(rgb=rgb, K=K, stamp_ns=stamp)
+            for role, conns in (('depth', depth), ('mask', mask)):
+                if not conns:
+                    continue
+                best = min(buffers[role], key=lambda e: abs(e[0] - stamp), default=None)
+                if best is None or abs(best[0] - stamp) > tol:
+                    self._problem(f'some frames on {t.color} have no {role} within {tol / 1e9:.3f} s on '
+                                  f'{t.depth if role == "depth" else t.agent_mask}')
+                    continue
+                arr = best[1]
+                if arr.shape != rgb.shape[:2]:
+                    topic = t.depth if role == 'depth' else t.agent_mask
+                    self._problem(f'{topic} is {arr.shape[1]}x{arr.shape[0]} px but {t.color} is '
+                                  f'{rgb.shape[1]}x{rgb.shape[0]} px; {role} is dropped for those frames')
+                    continue
+                if role == 'depth':
+                    frame.depth = arr
+                else:
+                    frame.agent_mask = arr
+            return frame
+
+        try:
+            for conn, log_ns, raw in self._reader.messages(connections=wanted):
+                role = roles[conn.id]
+                try:
+                    msg = self._reader.deserialize(raw, conn.msgtype)
+                except Exception as err:
+                    self._problem(f'a message on {conn.topic} could not be decoded ({err}); skipped')
+                    continue
+                stamp = _stamp_ns(msg, log_ns)
+                try:
+                    if role == 'color':
+                        rgb = (images.compressed_color_to_rgb(msg, f'{conn.topic}') if conn.msgtype == COMPRESSED_TYPE
+                               else images.color_to_rgb(msg, f'{conn.topic}'))
+                        pending.append((stamp, rgb))
+                    elif role == 'depth':
+                        arr = (images.compressed_to_array(msg, conn.topic).astype(np.float32) / 1000.0
+                               if conn.msgtype == COMPRESSED_TYPE else images.depth_to_metres(msg, conn.topic))
+                        buffers['depth'].append((stamp, arr))
+                        latest['depth'] = max(latest['depth'], stamp)
+                    elif role == 'mask':
+                        arr = (images.compressed_to_array(msg, conn.topic) > 0 if conn.msgtype == COMPRESSED_TYPE
+                               else images.mask_to_bool(msg, conn.topic))
+                        buffers['mask'].append((stamp, arr))
+                        latest['mask'] = max(latest['mask'], stamp)
+                    else:
+                        K = images.camera_info_to_K(msg, conn.topic)
+                except InputError as err:
+                    self._problem(f'{err}; those messages are skipped')
+                    continue
+                while pending and ready(pending[0][0]) and (K is not None or not depth):
+                    stamp0, rgb0 = pending.popleft()
+                    self.frame_count += 1
+                    yield pair(stamp0, rgb0)
+        except BagError:
+            raise
+        except GeneratorExit:
+            raise
+        except Exception as err:
+            msg = (f'bag {self.path} is truncated or corrupt after {self.frame_count} frames on {t.color} '
+                   f'({type(err).__name__}: {err}); the frames before that were read')
+            raise BagError(msg) from err
+        while pending:
+            stamp0, rgb0 = pending.popleft()
+            self.frame_count += 1
+            yield pair(stamp0, rgb0)
+
+
+def read_frames(path: str | Path, topics: BagTopics = BagTopics(), **kwargs: Any) -> list[Frame]:
+    """All frames of a bag as a list (see :class:`BagFrameReader`)."""
+    with BagFrameReader(path, topics, **kwargs) as reader:
+        return list(reader.frames())
+
+
+def read_scalars(path: str | Path, topic: str) -> list[tuple[int, float]]:
+    """``(log time ns, value)`` of a std_msgs Float32/Float64/Bool topic; [] when absent."""
+    from rosbags.highlevel import AnyReader
+
+    try:
+        with AnyReader([Path(path)], default_typestore=typestore()) as reader:
+            conns = [c for c in reader.connections if c.topic == topic]
+            out = []
+            for conn, log_ns, raw in reader.messages(connections=conns):
+                msg = reader.deserialize(raw, conn.msgtype)
+                out.append((int(log_ns), float(msg.data)))
+            return out
+    except Exception as err:
+        msg = f'bag {path}: cannot read {topic} ({type(err).__name__}: {err})'
+        raise BagError(msg) from err
+
+
+# -- writing -------------------------------------------------------------------------------------
+
+def make_image_msg(ts: Any, arr: np.ndarray, encoding: str, stamp_ns: int, frame_id: str) -> Any:
+    """A rosbags sensor_msgs/msg/Image holding ``arr`` (see :func:`images.image_fields`)."""
+    f = images.image_fields(arr, encoding)
+    return ts.types[IMAGE_TYPE](header=make_header(ts, stamp_ns, frame_id), height=f['height'],
+                                width=f['width'], encoding=f['encoding'], is_bigendian=f['is_bigendian'],
+                                step=f['step'], data=np.frombuffer(f['data'], dtype=np.uint8))
+
+
+def make_header(ts: Any, stamp_ns: int, frame_id: str) -> Any:
+    Time = ts.types['builtin_interfaces/msg/Time']
+    Header = ts.types['std_msgs/msg/Header']
+    return Header(stamp=Time(sec=int(stamp_ns // 1_000_000_000), nanosec=int(stamp_ns % 1_000_000_000)),
+                  frame_id=frame_id)
+
+
+def open_writer(path: str | Path, *, compress: bool = True) -> Any:
+    """A rosbags rosbag2 writer (MCAP storage, zstd chunk compression)."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
+
+    path = Path(path)
+    if path.exists():
+        msg = f'{path} exists already; remove it or choose another output'
+        raise BagError(msg)
+    writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
+    if compress:
+        writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+    return writer
+
+
+def write_reward_bag(
+    source: str | Path,
+    dest: str | Path,
+    rewards: Sequence[tuple[int, float]],
+    episode_return: float,
+    *,
+    copy: bool = True,
+    reward_topic: str = '/p2r/reward',
+    return_topic: str = '/p2r/episode_return',
+) -> Path:
+    """Write ``dest``: a copy of ``source`` plus reward topics (``copy``), or a sidecar bag with them only.
+
+    Args:
+        rewards: ``(stamp_ns, reward)`` per scored frame; written at that log time.
+        episode_return: written once on ``return_topic`` at the last reward's time.
+    """
+    from rosbags.highlevel import AnyReader
+
+    ts = typestore()
+    Float32 = ts.types['std_msgs/msg/Float32']
+    dest = Path(dest)
+    writer = open_writer(dest)
+    with writer:
+        if copy:
+            try:
+                with AnyReader([Path(source)], default_typestore=ts) as reader:
+                    conn_map = {}
+                    for c in reader.connections:
+                        conn_map[c.id] = writer.add_connection(c.topic, c.msgtype, msgdef=c.msgdef.data,
+                                                               rihs01=c.digest, typestore=ts)
+                    for c, log_ns, raw in reader.messages():
+                        writer.write(conn_map[c.id], log_ns, raw)
+            except BagError:
+                raise
+            except Exception as err:
+                msg = f'bag {source} could not be copied ({type(err).__name__}: {err})'
+                raise BagError(msg) from err
+        rc = writer.add_connection(reward_topic, 'std_msgs/msg/Float32', typestore=ts)
+        ec = writer.add_connection(return_topic, 'std_msgs/msg/Float32', typestore=ts)
+        last = 0
+        for stamp, r in rewards:
+            writer.write(rc, int(stamp), ts.serialize_cdr(Float32(data=float(r)), 'std_msgs/msg/Float32'))
+            last = max(last, int(stamp))
+        writer.write(ec, last, ts.serialize_cdr(Float32(data=float(episode_return)), 'std_msgs/msg/Float32'))
+    return dest
+

@@ -1,0 +1,45 @@
+"""Loading a demo from any source: a prepared ``.npz``, a rosbag2 bag, or a video file."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from p2r_ros.core.demo import load_demo_npz, prepare_demo
+from p2r_ros.core.types import DemoTracks, Frame
+from p2r_ros.errors import BagError, DemoError
+from p2r_ros.io.bag import BagFrameReader, BagTopics, is_bag, source_hash
+from p2r_ros.io.video import is_video, read_video
+
+
+def read_demo_frames(path: str | Path, topics: BagTopics = BagTopics(), *,
+                     tolerance_s: float = 0.02) -> tuple[list[Frame], list[str]]:
+    """Frames of a demo bag or video, and the problems met reading them."""
+    p = Path(path)
+    if not p.exists():
+        msg = f'demo {p} does not exist; pass a prepared .npz, a rosbag2 bag directory or a video file'
+        raise DemoError(msg)
+    if is_bag(p):
+        try:
+            with BagFrameReader(p, topics, tolerance_s=tolerance_s) as reader:
+                frames = list(reader.frames())
+                return frames, reader.problems
+        except BagError as err:
+            msg = f'demo bag unusable: {err}'
+            raise DemoError(msg) from err
+    if is_video(p):
+        return read_video(p), []
+    msg = f'demo {p} is neither a .npz, a rosbag2 bag (directory with metadata.yaml, or .mcap) nor a video'
+    raise DemoError(msg)
+
+
+def load_demo(path: str | Path, config: Any, topics: BagTopics = BagTopics(), *,
+              tolerance_s: float = 0.02) -> DemoTracks:
+    """A prepared demo from ``path``: read a ``.npz`` as is; prepare a bag or a video now."""
+    p = Path(path)
+    if p.suffix == '.npz':
+        return load_demo_npz(p)
+    frames, problems = read_demo_frames(p, topics, tolerance_s=tolerance_s)
+    source = {'path': str(p.resolve()), 'sha256': source_hash(p), 'problems': problems,
+              'kind': 'bag' if is_bag(p) else 'video'}
+    return prepare_demo(frames, config, source=source)

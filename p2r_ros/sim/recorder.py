@@ -1,0 +1,334 @@
+"""Record Meta-World 3 episodes as rosbag2 MCAP bags (headless MuJoCo rendering).
+
+One episode per process: under OSMesa only one renderer per process renders correctly, so
+:func:`record_episode` is meant to run in a fresh worker (see :mod:`p2r_ros.sim.dataset`).
+Object positions come from the episode seed; the env's reset randomness is frozen to that
+sample, so an episode is reproducible from its spec.
+
+Topics (stamped with simulation time):
+``/camera/color/image_raw`` rgb8, ``/camera/depth/image_raw`` 32FC1 m (or 16UC1 mm),
+``/camera/color/camera_info``, ``/camera/agent_mask`` mono8 (255 on the robot),
+``/sim/reward`` Float32 and ``/sim/success`` Bool for every sim step, and
+``/sim/object_points`` PointCloud2 (x, y, z float32, metres, camera optical frame) holding points
+on the task's movable objects from the simulator state, for the oracle.
+"""
+
+from __future__ import annotations
+
+import ctypes.util
+import json
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+SIM_VERSION = '1'
+
+
+def configure_gl() -> str:
+    """Pick a headless GL backend before mujoco is imported: OSMesa where present, else EGL."""
+    if 'MUJOCO_GL' in os.environ:
+        return os.environ['MUJOCO_GL']
+    backend = 'osmesa' if ctypes.util.find_library('OSMesa') else 'egl'
+    os.environ['MUJOCO_GL'] = backend
+    os.environ.setdefault('PYOPENGL_PLATFORM', backend)
+    return backend
+
+
+@dataclass
+class EpisodeSpec:
+    """Everything that defines one recorded episode."""
+
+    task: str
+    out: str
+    seed: int = 0
+    mode: str = 'expert'
+    params: dict[str, Any] = field(default_factory=dict)
+    camera: str = 'corner3'
+    width: int = 128
+    height: int = 128
+    stride: int = 1
+    max_steps: int = 150
+    depth_encoding: str = '32FC1'
+    appearance: dict[str, Any] = field(default_factory=dict)
+    role: str = 'rollout'
+
+
+def _make_env(task: str, seed: int) -> Any:
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+    env = ALL_V3_ENVIRONMENTS[task](render_mode=None)
+    env._partially_observable = False
+    try:
+        del env.sawyer_observation_space  # cached property: recompute with the goal observable
+    except AttributeError:
+        pass
+    rng = np.random.default_rng(seed)
+    space = env._random_reset_space
+    env._last_rand_vec = rng.uniform(space.low, space.high)
+    env._freeze_rand_vec = True
+    env._set_task_called = True
+    env.seed(seed)
+    return env
+
+
+def _descendants(model: Any, roots: set[int]) -> set[int]:
+    out = set(roots)
+    changed = True
+    while changed:
+        changed = False
+        for b in range(model.nbody):
+            if b not in out and int(model.body_parentid[b]) in out:
+                out.add(b)
+                changed = True
+    return out
+
+
+def agent_bodies(model: Any) -> set[int]:
+    """Bodies of the Sawyer robot: everything below its ``base`` (or ``right_arm_base_link``)."""
+    names = {model.body(i).name: i for i in range(model.nbody)}
+    roots = {names[n] for n in ('base', 'right_arm_base_link') if n in names}
+    return _descendants(model, roots)
+
+
+def object_bodies(model: Any, agent: set[int]) -> list[int]:
+    """Movable task bodies: not the robot, not mocap, with a joint on themselves or an ancestor."""
+    out = []
+    for b in range(1, model.nbody):
+        if b in agent or model.body_mocapid[b] >= 0:
+            continue
+        a, jointed = b, False
+        while a > 0:
+            if model.body_jntnum[a] > 0:
+                jointed = True
+                break
+            a = int(model.body_parentid[a])
+        if jointed and model.body_geomnum[b] > 0:
+            out.append(b)
+    return out
+
+
+def _object_local_points(model: Any, bodies: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """Geom ids and ``(g, 9, 3)`` local points (centre and 8 AABB corners) of visible object geoms."""
+    geoms, pts = [], []
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float64)
+    for g in range(model.ngeom):
+        if int(model.geom_bodyid[g]) in bodies and model.geom_rgba[g, 3] > 0 and model.geom_group[g] < 3:
+            c, half = model.geom_aabb[g, :3], model.geom_aabb[g, 3:]
+            geoms.append(g)
+            pts.append(np.vstack([c, c + signs * half]))
+    return np.array(geoms, int), np.array(pts, np.float64).reshape(-1, 9, 3)
+
+
+def _apply_appearance(model: Any, appearance: dict[str, Any], objects: list[int]) -> None:
+    """Tier-C appearance gap: light intensity, object colour and table tint."""
+    if not appearance:
+        return
+    scale = float(appearance.get('light_scale', 1.0))
+    model.light_diffuse[:] = np.clip(model.light_diffuse * scale, 0, 1)
+    model.light_ambient[:] = np.clip(model.light_ambient * scale + float(appearance.get('ambient', 0.0)), 0, 1)
+    if 'object_rgb' in appearance:
+        rgb = np.asarray(appearance['object_rgb'], np.float64)
+        for g in range(model.ngeom):
+            if int(model.geom_bodyid[g]) in objects:
+                model.geom_rgba[g, :3] = rgb
+                mid = int(model.geom_matid[g])
+                if mid >= 0:
+                    model.mat_rgba[mid, :3] = rgb
+    if 'table_rgb' in appearance:
+        rgb = np.asarray(appearance['table_rgb'], np.float64)
+        names = {model.body(i).name: i for i in range(model.nbody)}
+        table = names.get('tablelink')
+        for g in range(model.ngeom):
+            if table is not None and int(model.geom_bodyid[g]) == table:
+                mid = int(model.geom_matid[g])
+                if mid >= 0:
+                    model.mat_rgba[mid, :3] = rgb
+                model.geom_rgba[g, :3] = rgb
+
+
+class Camera:
+    """Renders RGB, metric depth and the agent mask of one MuJoCo camera, upright."""
+
+    def __init__(self, model: Any, name: str, width: int, height: int) -> None:
+        import mujoco
+
+        self.mujoco = mujoco
+        self.model = model
+        self.name = name
+        self.cam_id = model.camera(name).id
+        self.renderer = mujoco.Renderer(model, height, width)
+        for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
+                     mujoco.mjtRndFlag.mjRND_SKYBOX):
+            self.renderer.scene.flags[flag] = 0
+        self.option = mujoco.MjvOption()
+        self.option.sitegroup[:] = 0
+        self.width, self.height = width, height
+        fovy = np.deg2rad(float(model.cam_fovy[self.cam_id]))
+        f = 0.5 * height / np.tan(fovy / 2)
+        self.K = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]], np.float64)
+        agent = agent_bodies(model)
+        self.agent_geoms = np.array([int(model.geom_bodyid[g]) in agent for g in range(model.ngeom)], bool)
+        self.flip = False
+
+    def update_flip(self, data: Any) -> None:
+        # Some Meta-World cameras are mounted upside-down: rotate their images by 180 degrees
+        # (a physical camera rolled by 180 degrees, so the intrinsics stay valid).
+        up = data.cam_xmat[self.cam_id].reshape(3, 3)[:, 1]
+        self.flip = bool(up[2] < 0)
+
+    def _orient(self, img: np.ndarray) -> np.ndarray:
+        return np.ascontiguousarray(img[::-1, ::-1]) if self.flip else img
+
+    def render(self, data: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        r = self.renderer
+        r.update_scene(data, camera=self.name, scene_option=self.option)
+        rgb = r.render().copy()
+        r.enable_depth_rendering()
+        r.update_scene(data, camera=self.name, scene_option=self.option)
+        depth = r.render().astype(np.float32)
+        r.disable_depth_rendering()
+        r.enable_segmentation_rendering()
+        r.update_scene(data, camera=self.name, scene_option=self.option)
+        seg = r.render()
+        r.disable_segmentation_rendering()
+        ids, types = seg[..., 0], seg[..., 1]
+        is_geom = (types == int(self.mujoco.mjtObj.mjOBJ_GEOM)) & (ids >= 0)
+        mask = np.zeros(ids.shape, bool)
+        mask[is_geom] = self.agent_geoms[ids[is_geom]]
+        depth[~np.isfinite(depth) | (depth <= 0)] = np.nan
+        return self._orient(rgb), self._orient(depth), self._orient(mask)
+
+    def to_camera_frame(self, data: Any, world: np.ndarray) -> np.ndarray:
+        """``(n, 3)`` world points to the optical frame of the (oriented) image, metres."""
+        pos = data.cam_xpos[self.cam_id]
+        R = data.cam_xmat[self.cam_id].reshape(3, 3)
+        p = (world - pos) @ R  # MuJoCo camera axes: x right, y up, looking along -z
+        x, y, z = p[:, 0], -p[:, 1], -p[:, 2]
+        if self.flip:
+            x, y = -x, -y
+        return np.stack([x, y, z], axis=1)
+
+    def close(self) -> None:
+        self.renderer.close()
+
+
+def record_episode(spec: EpisodeSpec | dict[str, Any]) -> dict[str, Any]:
+    """Simulate and write one episode bag to ``spec.out``; returns its summary."""
+    if isinstance(spec, dict):
+        spec = EpisodeSpec(**spec)
+    configure_gl()
+    from p2r_ros.io.bag import make_header, make_image_msg, open_writer, typestore
+    from p2r_ros.sim.policies import make_policy
+
+    env = _make_env(spec.task, spec.seed)
+    obs, _ = env.reset()
+    params = dict(spec.params)
+    if spec.mode == 'stop_short':
+        params['k'] = max(1, _expert_success_step(spec) - int(params.get('margin', 4)))
+    rng = np.random.default_rng(spec.seed + 7919)
+    policy = make_policy(spec.task, spec.mode, params, rng, env)
+    model, data = env.model, env.data
+    agent = agent_bodies(model)
+    objects = object_bodies(model, agent)
+    _apply_appearance(model, spec.appearance, objects)
+    geoms, local = _object_local_points(model, objects)
+    cam = Camera(model, spec.camera, spec.width, spec.height)
+    cam.update_flip(data)
+    ts = typestore()
+    T = ts.types
+    dt_ns = int(round(env.dt * 1e9))
+    t0 = 1_000_000_000
+    frame_id = f'{spec.camera}_optical_frame'
+    out = Path(spec.out)
+    writer = open_writer(out)
+    rewards: list[float] = []
+    successes: list[bool] = []
+    frames = 0
+    with writer:
+        c_rgb = writer.add_connection('/camera/color/image_raw', 'sensor_msgs/msg/Image', typestore=ts)
+        c_depth = writer.add_connection('/camera/depth/image_raw', 'sensor_msgs/msg/Image', typestore=ts)
+        c_info = writer.add_connection('/camera/color/camera_info', 'sensor_msgs/msg/CameraInfo', typestore=ts)
+        c_mask = writer.add_connection('/camera/agent_mask', 'sensor_msgs/msg/Image', typestore=ts)
+        c_rew = writer.add_connection('/sim/reward', 'std_msgs/msg/Float32', typestore=ts)
+        c_succ = writer.add_connection('/sim/success', 'std_msgs/msg/Bool', typestore=ts)
+        c_obj = writer.add_connection('/sim/object_points', 'sensor_msgs/msg/PointCloud2', typestore=ts)
+
+        def write_frame(step: int) -> None:
+            stamp = t0 + step * dt_ns
+            rgb, depth, mask = cam.render(data)
+            header = make_header(ts, stamp, frame_id)
+            for conn, arr, enc in ((c_rgb, rgb, 'rgb8'), (c_depth, depth, spec.depth_encoding),
+                                   (c_mask, mask, 'mono8')):
+                msg = make_image_msg(ts, arr, enc, stamp, frame_id)
+                writer.write(conn, stamp, ts.serialize_cdr(msg, msg.__msgtype__))
+            K = cam.K
+            info = T['sensor_msgs/msg/CameraInfo'](
+                header=header, height=spec.height, width=spec.width, distortion_model='plumb_bob',
+                d=np.zeros(5), k=K.ravel(), r=np.eye(3).ravel(),
+                p=np.hstack([K, np.zeros((3, 1))]).ravel(), binning_x=0, binning_y=0,
+                roi=T['sensor_msgs/msg/RegionOfInterest'](x_offset=0, y_offset=0, height=0, width=0,
+                                                          do_rectify=False))
+            writer.write(c_info, stamp, ts.serialize_cdr(info, 'sensor_msgs/msg/CameraInfo'))
+            world = (np.einsum('gij,gkj->gki', data.geom_xmat[geoms].reshape(-1, 3, 3), local)
+                     + data.geom_xpos[geoms][:, None, :]).reshape(-1, 3)
+            pts = cam.to_camera_frame(data, world).astype('<f4')
+            PF = T['sensor_msgs/msg/PointField']
+            cloud = T['sensor_msgs/msg/PointCloud2'](
+                header=header, height=1, width=len(pts),
+                fields=[PF(name=n, offset=4 * i, datatype=7, count=1) for i, n in enumerate('xyz')],
+                is_bigendian=False, point_step=12, row_step=12 * len(pts),
+                data=np.frombuffer(pts.tobytes(), np.uint8), is_dense=True)
+            writer.write(c_obj, stamp, ts.serialize_cdr(cloud, 'sensor_msgs/msg/PointCloud2'))
+
+        write_frame(0)
+        frames += 1
+        for step in range(1, spec.max_steps + 1):
+            action = policy(obs, step - 1)
+            obs, reward, _, _, info = env.step(action)
+            stamp = t0 + step * dt_ns
+            rewards.append(float(reward))
+            successes.append(bool(info['success']))
+            writer.write(c_rew, stamp, ts.serialize_cdr(T['std_msgs/msg/Float32'](data=float(reward)),
+                                                        'std_msgs/msg/Float32'))
+            writer.write(c_succ, stamp, ts.serialize_cdr(T['std_msgs/msg/Bool'](data=bool(info['success'])),
+                                                         'std_msgs/msg/Bool'))
+            if step % spec.stride == 0 or step == spec.max_steps:
+                write_frame(step)
+                frames += 1
+        summary = {
+            'task': spec.task, 'mode': spec.mode, 'params': params, 'seed': spec.seed, 'camera': spec.camera,
+            'width': spec.width, 'height': spec.height, 'stride': spec.stride, 'max_steps': spec.max_steps,
+            'depth_encoding': spec.depth_encoding, 'appearance': spec.appearance, 'role': spec.role,
+            'success': bool(successes[-1]), 'ever_success': bool(any(successes)),
+            'env_return': float(np.mean(rewards)), 'frames': frames, 'sim_version': SIM_VERSION,
+            'hard': spec.mode in ('offset_target', 'stop_short', 'wrong_way'),
+        }
+        writer.set_custom_data('p2r_sim', json.dumps(summary))
+    cam.close()
+    env.close()
+    summary['path'] = str(out)
+    return summary
+
+
+def _expert_success_step(spec: EpisodeSpec) -> int:
+    """First step at which the plain expert succeeds on this spec's scene (no rendering)."""
+    from p2r_ros.sim.policies import expert_for
+
+    env = _make_env(spec.task, spec.seed)
+    obs, _ = env.reset()
+    expert = expert_for(spec.task)
+    try:
+        for step in range(1, spec.max_steps + 1):
+            obs, _, _, _, info = env.step(expert.get_action(obs))
+            if info['success']:
+                return step
+        return spec.max_steps
+    finally:
+        env.close()
+
+
+def spec_dict(spec: EpisodeSpec) -> dict[str, Any]:
+    return asdict(spec)
