@@ -52,18 +52,35 @@ def check_frames(frames: Sequence[Frame], what: str = 'demo') -> list[Frame]:
     return frames
 
 
-def unchanged_at_seeds(first_rgb: np.ndarray, last_rgb: np.ndarray, seeds: np.ndarray, *,
-                       patch: int = 7, threshold: float = 8.0) -> np.ndarray:
-    """``(N,) bool``: the image around each seed looks the same in the last frame as in the first.
+def unchanged_at_seeds(frames: Sequence[Frame], seeds: np.ndarray, *, patch: int = 7,
+                       threshold: float = 8.0, use_masks: bool = True) -> np.ndarray:
+    """``(N,) bool``: the image around each seed looks, late in the demo, as it did in the first frame.
 
     Change detection that does not depend on tracking: a point that truly stayed put still
     shows its patch at its seed position at the end, even when the tracker drifted off it
-    (dragged by the agent passing over, or by a moving edge next to it).
+    (dragged by the agent passing over, or by a moving edge next to it). Each seed is judged on
+    the latest frame of the second half in which the agent does not cover its patch (when masks
+    are known); a seed covered in all of them cannot be verified and counts as unchanged.
     """
-    g0 = to_gray(first_rgb).astype(np.float32)
-    g1 = to_gray(last_rgb).astype(np.float32)
-    diff = cv2.blur(np.abs(g0 - g1), (patch, patch))
-    return sample_image(diff, seeds) < threshold
+    g0 = to_gray(frames[0].rgb).astype(np.float32)
+    n = len(seeds)
+    result = np.zeros(n, bool)
+    undecided = np.ones(n, bool)
+    H = len(frames)
+    for t in range(H - 1, H // 2 - 1, -1):
+        if not undecided.any():
+            break
+        f = frames[t]
+        diff = cv2.blur(np.abs(g0 - to_gray(f.rgb).astype(np.float32)), (patch, patch))
+        usable = undecided.copy()
+        if use_masks and f.agent_mask is not None:
+            covered = cv2.blur(f.agent_mask.astype(np.float32), (patch, patch))
+            usable &= sample_image(covered, seeds) == 0
+        result[usable] = sample_image(diff, seeds[usable]) < threshold
+        undecided &= ~usable
+        if not use_masks or f.agent_mask is None:
+            break
+    return result | undecided
 
 
 def select_task_points(
@@ -72,15 +89,14 @@ def select_task_points(
     masks: list[np.ndarray | None],
     config: Any,
     *,
-    first_rgb: np.ndarray | None = None,
-    last_rgb: np.ndarray | None = None,
+    frames: Sequence[Frame] | None = None,
 ) -> tuple[np.ndarray, dict[str, int]]:
     """Decide which demo tracks are task-relevant object points.
 
     Args:
         tracks: ``(H, N, 2)`` pixels. visible: ``(H, N)`` bool.
         masks: per-frame agent masks (``None`` where unknown).
-        first_rgb, last_rgb: first and last demo frames for change detection at the seeds.
+        frames: the demo frames, for change detection at the seeds (:func:`unchanged_at_seeds`).
 
     Returns:
         ``(N,) bool`` keep flags, and counts of what was dropped and why.
@@ -101,8 +117,8 @@ def select_task_points(
     moving_ref = np.percentile(max_disp[~agent], 90) if (~agent).any() else 0.0
     threshold = max(config.min_motion_px, config.min_motion_fraction * moving_ref)
     stationary = max_disp < threshold
-    if first_rgb is not None and last_rgb is not None:
-        stationary |= unchanged_at_seeds(first_rgb, last_rgb, tracks[0])
+    if frames is not None:
+        stationary |= unchanged_at_seeds(frames, tracks[0], use_masks=have_masks)
     keep = ~agent & ~stationary & ~lost
     counts = {
         'seeded': int(N),
@@ -179,8 +195,7 @@ def prepare_demo(frames: Sequence[Frame], config: Any, *, source: dict[str, Any]
     tracker = make_tracker(config)
     tracks, visible = track_sequence(tracker, frames, seeds)
     masks = [f.agent_mask for f in frames]
-    keep, counts = select_task_points(tracks, visible, masks, config, first_rgb=frames[0].rgb,
-                                      last_rgb=frames[-1].rgb)
+    keep, counts = select_task_points(tracks, visible, masks, config, frames=frames)
     tracks_3d = None
     if use_3d and keep.any():
         t3, has_depth = lift_tracks(frames, tracks[:, keep], config)

@@ -175,10 +175,10 @@ class LucasKanadeTracker:
         inside = (new[:, 0] >= 0) & (new[:, 0] <= w - 1) & (new[:, 1] >= 0) & (new[:, 1] <= h - 1)
         visible = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < self.fb_threshold) & inside
         visible &= np.isfinite(new).all(axis=1)
-        if self.appearance_threshold > -1.0 and visible.any():
-            # Drift check: a point dragged off its surface (by an object edge or the agent) no
-            # longer looks like it did in the first frame.
-            idx = np.flatnonzero(visible & self._textured)
+        # Drift check: a point dragged off its surface (by an object edge or the agent) no longer
+        # looks like it did in the first frame.
+        idx = np.flatnonzero(visible & self._textured)
+        if idx.size:
             ncc = _patch_ncc(self._ref[idx], _patches(gray, new[idx], self.appearance_patch))
             visible[idx[ncc < self.appearance_threshold]] = False
         if self.use_agent_mask and frame.agent_mask is not None:

@@ -12,6 +12,10 @@ Modes (``params`` in brackets):
   would succeed (found by a dry run), then it holds still (a near miss);
 - ``wrong_way``: moves the object the other way where the task allows (the opposite task's
   expert, or the goal mirrored), else an offset target.
+
+In every mode the arm holds still from the first step at which the task succeeds, so that a
+successful episode ends in the goal configuration (Meta-World's door, for one, swings past its
+success region when the expert keeps pushing).
 """
 
 from __future__ import annotations
@@ -92,18 +96,28 @@ def make_policy(task: str, mode: str, params: dict[str, Any], rng: np.random.Gen
                 return expert.get_action(o)
 
             return mirrored
-        offset = np.array([0.0, -0.06, 0.0])
+        offset = np.array([0.10, 0.0, 0.0])
         return lambda obs, t: expert.get_action(np.r_[obs[:4], obs[4:7] + offset, obs[7:]])
     msg = f'unknown policy mode {mode!r}; choose one of {", ".join(MODES)}'
     raise ValueError(msg)
 
 
-def dataset_schedule(index: int, rng: np.random.Generator, max_steps: int) -> tuple[str, dict[str, Any]]:
-    """Mode and parameters of rollout ``index`` of a dataset: a fixed cycle of mixed quality in which
-    three of every nine rollouts are hard near-misses."""
-    cycle = ('expert', 'stop_after', 'offset_target', 'noisy', 'stop_short', 'random',
-             'noisy', 'wrong_way', 'stop_after')
+SCHEDULES = {
+    # Mixed quality; three of every nine rollouts are hard near-misses.
+    'mixed': ('expert', 'stop_after', 'offset_target', 'noisy', 'stop_short', 'random',
+              'noisy', 'wrong_way', 'stop_after'),
+    # The committed fixtures: two that succeed, two that fail.
+    'fixture': ('expert', 'stop_after', 'noisy_low', 'wrong_way'),
+}
+
+
+def dataset_schedule(index: int, rng: np.random.Generator, max_steps: int,
+                     schedule: str = 'mixed') -> tuple[str, dict[str, Any]]:
+    """Mode and parameters of rollout ``index`` of a dataset under ``schedule`` (see :data:`SCHEDULES`)."""
+    cycle = SCHEDULES[schedule]
     mode = cycle[index % len(cycle)]
+    if mode == 'noisy_low':
+        return 'noisy', {'sigma': 0.1}
     if mode == 'noisy':
         return mode, {'sigma': float(rng.choice([0.2, 0.5, 1.0, 1.5]))}
     if mode == 'stop_after':

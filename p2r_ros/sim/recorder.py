@@ -285,12 +285,18 @@ def record_episode(spec: EpisodeSpec | dict[str, Any]) -> dict[str, Any]:
 
         write_frame(0)
         frames += 1
+        held: np.ndarray | None = None
         for step in range(1, spec.max_steps + 1):
             action = policy(obs, step - 1)
+            if held is not None:
+                action = held  # the task is done: hold still so the scene stays at the goal
             obs, reward, _, _, info = env.step(action)
             stamp = t0 + step * dt_ns
             rewards.append(float(reward))
             successes.append(bool(info['success']))
+            if info['success'] and held is None:
+                held = np.zeros(4, np.float32)
+                held[3] = action[3]
             writer.write(c_rew, stamp, ts.serialize_cdr(T['std_msgs/msg/Float32'](data=float(reward)),
                                                         'std_msgs/msg/Float32'))
             writer.write(c_succ, stamp, ts.serialize_cdr(T['std_msgs/msg/Bool'](data=bool(info['success'])),

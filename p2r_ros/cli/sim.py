@@ -1,0 +1,80 @@
+"""``p2r-sim``: record Meta-World episodes as rosbag2 MCAP bags.
+
+    p2r-sim record --task drawer-open-v3 --mode expert --out ep_bag
+    p2r-sim dataset --tasks drawer-open-v3 door-open-v3 --episodes 50 --out .cache/dataset
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from p2r_ros.sim.policies import MODES, SCHEDULES
+
+DEFAULT_TASKS = ('drawer-open-v3', 'door-open-v3', 'button-press-topdown-v3', 'window-open-v3',
+                 'faucet-open-v3', 'plate-slide-v3')
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument('--camera', default='corner3', help='MuJoCo camera name (default corner3)')
+    p.add_argument('--size', type=int, default=128, help='image width and height, px (default 128)')
+    p.add_argument('--stride', type=int, default=2, help='record every STRIDE-th sim step (default 2)')
+    p.add_argument('--max-steps', type=int, default=150, help='sim steps per episode (default 150)')
+    p.add_argument('--depth-encoding', default='16UC1', choices=('16UC1', '32FC1'),
+                   help='16UC1 millimetres (default, smaller) or 32FC1 metres')
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog='p2r-sim', description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest='cmd', required=True)
+    rec = sub.add_parser('record', help='record one episode')
+    rec.add_argument('--task', required=True)
+    rec.add_argument('--mode', default='expert', choices=MODES)
+    rec.add_argument('--params', default='{}', help='mode parameters as JSON, e.g. \'{"sigma": 0.5}\'')
+    rec.add_argument('--seed', type=int, default=0)
+    rec.add_argument('--out', required=True, help='bag directory to create')
+    _common(rec)
+    ds = sub.add_parser('dataset', help='record demos and mixed-quality rollouts for tasks')
+    ds.add_argument('--tasks', nargs='+', default=list(DEFAULT_TASKS))
+    ds.add_argument('--episodes', type=int, default=50, help='rollouts per task')
+    ds.add_argument('--demos', type=int, default=1, help='expert demos per task (distinct seeds)')
+    ds.add_argument('--out', required=True)
+    ds.add_argument('--workers', type=int, default=2)
+    ds.add_argument('--seed', type=int, default=0)
+    ds.add_argument('--schedule', default='mixed', choices=sorted(SCHEDULES))
+    ds.add_argument('--rollout-camera', default=None, help='camera of the rollouts (viewpoint gap)')
+    ds.add_argument('--appearance-gap', action='store_true',
+                    help='rollouts with changed lighting, object colours and table tint')
+    _common(ds)
+    args = parser.parse_args(argv)
+    from p2r_ros.sim.recorder import EpisodeSpec, record_episode
+
+    if args.cmd == 'record':
+        try:
+            params = json.loads(args.params)
+        except json.JSONDecodeError as err:
+            print(f'p2r-sim: --params is not valid JSON: {err}', file=sys.stderr)
+            return 2
+        summary = record_episode(EpisodeSpec(
+            task=args.task, out=args.out, seed=args.seed, mode=args.mode, params=params, camera=args.camera,
+            width=args.size, height=args.size, stride=args.stride, max_steps=args.max_steps,
+            depth_encoding=args.depth_encoding))
+        print(json.dumps(summary))
+        return 0
+    from p2r_ros.sim.dataset import build_dataset, plan_dataset
+
+    specs = plan_dataset(args.tasks, args.episodes, args.out, demos=args.demos, seed=args.seed,
+                         camera=args.camera, rollout_camera=args.rollout_camera, size=args.size,
+                         stride=args.stride, max_steps=args.max_steps, depth_encoding=args.depth_encoding,
+                         schedule=args.schedule, appearance_gap=args.appearance_gap)
+    results = build_dataset(specs, args.out, workers=args.workers)
+    errors = [r for r in results if 'error' in r]
+    for r in errors:
+        print(f'p2r-sim: {r["path"]}: {r["error"]}', file=sys.stderr)
+    return 1 if errors else 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
