@@ -386,7 +386,7 @@ class RewardNode(Node):
 
     # -- diagnostics ------------------------------------------------------------------------------
     def _publish_diagnostics(self) -> None:
-        lat = np.array(self._latencies) if self._latencies else np.array([np.nan])
+        lat = np.array(self._latencies) if self._latencies else np.zeros(1)
         with self._lock:
             scorer = self.scorer
             active = scorer is not None and scorer.active
@@ -401,7 +401,7 @@ class RewardNode(Node):
             status.message = 'episode running' if active else 'idle'
         values = {**self.counters, 'frames_dropped_unpaired': self.sync.dropped_unpaired,
                   'live_points': live, 'episode_active': active, 'demo_status': self.demo_status,
-                  'latency_ms_p50': float(np.nanpercentile(lat, 50)), 'latency_ms_p99': float(np.nanpercentile(lat, 99))}
+                  'latency_ms_p50': float(np.percentile(lat, 50)), 'latency_ms_p99': float(np.percentile(lat, 99))}
         status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
         arr = DiagnosticArray(status=[status])
         arr.header.stamp = self.get_clock().now().to_msg()

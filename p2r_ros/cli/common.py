@@ -1,0 +1,74 @@
+"""What the command-line tools share: config loading, topic flags, and turning errors into one line."""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import sys
+from typing import Any, Callable
+
+from p2r_ros.config import load_parameters_yaml, node_config, scorer_config, split_parameters
+from p2r_ros.errors import P2RError
+from p2r_ros.io.bag import BagTopics
+
+
+def add_topic_flags(p: argparse.ArgumentParser, prefix: str = '') -> None:
+    """--color-topic, --depth-topic, --camera-info-topic, --agent-mask-topic (defaults: the sim recorder's)."""
+    d = BagTopics()
+    p.add_argument(f'--{prefix}color-topic', default=d.color, help=f'colour image topic (default {d.color})')
+    p.add_argument(f'--{prefix}depth-topic', default=d.depth, help=f'depth topic, "" for none (default {d.depth})')
+    p.add_argument(f'--{prefix}camera-info-topic', default=d.camera_info,
+                   help=f'CameraInfo topic (default {d.camera_info})')
+    p.add_argument(f'--{prefix}agent-mask-topic', default=d.agent_mask,
+                   help=f'agent mask topic, "" for none (default {d.agent_mask})')
+
+
+def topics_from(args: argparse.Namespace, prefix: str = '') -> BagTopics:
+    g = lambda name: getattr(args, prefix + name)  # noqa: E731
+    return BagTopics(color=g('color_topic'), depth=g('depth_topic'), camera_info=g('camera_info_topic'),
+                     agent_mask=g('agent_mask_topic'))
+
+
+def add_config_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument('--config', help="the node's YAML params file (share/p2r_ros/config/p2r_reward.yaml layout)")
+    p.add_argument('--set', action='append', default=[], metavar='NAME=VALUE',
+                   help='override one parameter, e.g. --set matcher=sift (repeatable)')
+
+
+def _parse_value(text: str) -> Any:
+    import yaml
+
+    return yaml.safe_load(text)
+
+
+def configs_from(args: argparse.Namespace) -> tuple[Any, Any]:
+    """(ScorerConfig, NodeConfig) from --config and --set."""
+    values = load_parameters_yaml(args.config) if getattr(args, 'config', None) else {}
+    for item in getattr(args, 'set', []) or []:
+        if '=' not in item:
+            msg = f'--set takes NAME=VALUE, got {item!r}'
+            raise P2RError(msg)
+        k, v = item.split('=', 1)
+        values[k.strip()] = _parse_value(v)
+    scorer, node = split_parameters(values)
+    return scorer_config(scorer), node_config(node)
+
+
+def cli_errors(prog: str) -> Callable[[Callable[..., int]], Callable[..., int]]:
+    """Decorate a main(): a P2RError becomes one line on stderr and exit status 2."""
+
+    def deco(fn: Callable[..., int]) -> Callable[..., int]:
+        @functools.wraps(fn)
+        def wrapper(*a: Any, **kw: Any) -> int:
+            try:
+                return fn(*a, **kw)
+            except P2RError as err:
+                print(f'{prog}: error: {err}', file=sys.stderr)
+                return 2
+            except KeyboardInterrupt:
+                print(f'{prog}: interrupted', file=sys.stderr)
+                return 130
+
+        return wrapper
+
+    return deco
