@@ -54,14 +54,15 @@ def render(obj_xy: tuple[float, float], agent_x: float | None, *, depth: bool = 
 
 
 def episode(start: tuple[float, float], end: tuple[float, float], n: int = 20, *, agent: bool = True,
-            stop_fraction: float = 1.0, **kw) -> tuple[list[Frame], np.ndarray]:
-    """Object moves linearly from ``start`` toward ``end``; stops at ``stop_fraction`` of the way.
+            stop_fraction: float = 1.0, onset: float = 0.25, **kw) -> tuple[list[Frame], np.ndarray]:
+    """The agent sweeps in from frame 0; from ``onset`` (fraction of the episode) the object moves
+    linearly from ``start`` toward ``end`` and stops at ``stop_fraction`` of the way.
 
     Returns frames and the true object top-left per frame ``(n, 2)``.
     """
     frames, truth = [], []
     for t in range(n):
-        a = min(t / (n - 1), stop_fraction)
+        a = min(max(0.0, (t / (n - 1) - onset) / (1 - onset)), stop_fraction)
         xy = (start[0] + a * (end[0] - start[0]), start[1] + a * (end[1] - start[1]))
         agent_x = (5 + 3.0 * t) if agent else None
         frames.append(render(xy, agent_x, stamp_ns=t * 100_000_000, **kw))

@@ -106,14 +106,19 @@ def select_task_points(
     disp = np.linalg.norm(tracks - tracks[0:1], axis=2)  # (H, N)
     max_disp = disp.max(axis=0)
     if have_masks:
+        reach = config.agent_mask_dilate_px + config.lk_window_px // 2
         on_agent = np.stack([mask_at(dilate_mask(m, config.agent_mask_dilate_px), tracks[t])
                              for t, m in enumerate(masks)])
+        near_agent = np.stack([mask_at(dilate_mask(m, reach), tracks[t]) for t, m in enumerate(masks)])
         agent = on_agent[0] | on_agent[-1] | (on_agent.mean(axis=0) > 0.5)
     else:
         onset = max(1, int(round(config.agent_heuristic_fraction * (H - 1))))
         agent = disp[: onset + 1].max(axis=0) > max(config.min_motion_px, 1.0)
-    # The goal is the last frame: a point not seen there (occluded, or re-found elsewhere) is unreliable.
+    # The goal is the last frame: a point not seen near it is unreliable; so is one the tracker lost
+    # for a while with no agent to explain it (occluded by the moving object, then re-found elsewhere).
     lost = (visible.mean(axis=0) < 0.5) | ~visible[-max(1, H // 5):].any(axis=0)
+    unexplained = ~visible & ~near_agent if have_masks else ~visible
+    lost |= _longest_run(unexplained) > max(3, H // 10)
     moving_ref = np.percentile(max_disp[~agent], 90) if (~agent).any() else 0.0
     threshold = max(config.min_motion_px, config.min_motion_fraction * moving_ref)
     stationary = max_disp < threshold
@@ -129,6 +134,16 @@ def select_task_points(
         'agent_from_masks': int(have_masks),
     }
     return keep, counts
+
+
+def _longest_run(flags: np.ndarray) -> np.ndarray:
+    """``(N,)`` length of the longest run of True along axis 0 of ``(H, N)`` flags."""
+    best = np.zeros(flags.shape[1], int)
+    run = np.zeros(flags.shape[1], int)
+    for row in flags:
+        run = np.where(row, run + 1, 0)
+        best = np.maximum(best, run)
+    return best
 
 
 def _fill_nan_over_time(x: np.ndarray) -> np.ndarray:

@@ -71,9 +71,10 @@ def dilate_mask(mask: np.ndarray | None, pixels: int) -> np.ndarray | None:
 
 
 def propagate_hidden(
-    prev: np.ndarray, new: np.ndarray, visible: np.ndarray, anchor: np.ndarray, k: int = 4
+    prev: np.ndarray, new: np.ndarray, visible: np.ndarray, anchor: np.ndarray,
+    velocity: np.ndarray | None = None, k: int = 6, sigma_px: float = 1.5,
 ) -> np.ndarray:
-    """Move hidden points with the mean motion of their ``k`` nearest visible neighbours.
+    """Move hidden points with the motion of visible neighbours that moved like them.
 
     Args:
         prev: ``(n, 2)`` positions in the previous frame.
@@ -81,10 +82,13 @@ def propagate_hidden(
         visible: ``(n,) bool``.
         anchor: ``(n, 2)`` positions in which neighbourhood is measured (the first frame's layout,
             so that neighbours stay those on the same part of the object).
+        velocity: ``(n, 2)`` each point's displacement in the previous step, or None. Neighbours
+            whose previous displacement differs from the hidden point's (a static background
+            point next to a moving object) get little weight.
 
     Returns:
-        ``(n, 2)``: ``new`` where visible, else ``prev`` plus the neighbours' displacement
-        (``prev`` unchanged when nothing is visible).
+        ``(n, 2)``: ``new`` where visible, else ``prev`` plus the neighbours' weighted
+        displacement (``prev`` unchanged when nothing is visible).
     """
     out = new.copy()
     hidden = ~visible
@@ -94,13 +98,17 @@ def propagate_hidden(
     if len(vis_idx) == 0:
         out[hidden] = prev[hidden]
         return out
+    hid_idx = np.flatnonzero(hidden)
     disp = new[vis_idx] - prev[vis_idx]
-    d2 = ((anchor[hidden][:, None, :] - anchor[vis_idx][None, :, :]) ** 2).sum(-1)
+    d2 = ((anchor[hid_idx][:, None, :] - anchor[vis_idx][None, :, :]) ** 2).sum(-1)
     kk = min(k, len(vis_idx))
     nearest = np.argpartition(d2, kk - 1, axis=1)[:, :kk]
     weights = 1.0 / (np.take_along_axis(d2, nearest, axis=1) + 1.0)
+    if velocity is not None:
+        dv = velocity[vis_idx][nearest] - velocity[hid_idx][:, None, :]
+        weights = weights * np.exp(-(dv ** 2).sum(-1) / (2 * sigma_px ** 2)) + 1e-12
     weights /= weights.sum(axis=1, keepdims=True)
-    out[hidden] = prev[hidden] + (disp[nearest] * weights[..., None]).sum(axis=1)
+    out[hid_idx] = prev[hid_idx] + (disp[nearest] * weights[..., None]).sum(axis=1)
     return out
 
 
@@ -139,12 +147,14 @@ class LucasKanadeTracker:
         self._points: np.ndarray | None = None
         self._anchor: np.ndarray | None = None
         self._ref: np.ndarray | None = None
+        self._velocity: np.ndarray | None = None
 
     def start(self, frame: Frame, points: np.ndarray) -> None:
         pts = np.asarray(points, dtype=np.float32).reshape(-1, 2)
         self._prev_gray = to_gray(frame.rgb)
         self._points = pts.copy()
         self._anchor = pts.copy()
+        self._velocity = np.zeros_like(pts)
         self._ref = _patches(self._prev_gray, pts, self.appearance_patch)
         # NCC of nearly flat patches is noise: check appearance only where there is texture.
         self._textured = self._ref.reshape(len(pts), -1).std(axis=1) > 6.0
@@ -187,9 +197,10 @@ class LucasKanadeTracker:
             share = cv2.blur(mask.astype(np.float32), self.window)
             visible &= ~mask_at(mask, new) & (sample_image(share, new) < self.max_agent_share)
         new = np.where(np.isfinite(new), new, prev)
-        out = propagate_hidden(prev, new, visible, self._anchor).astype(np.float32)
+        out = propagate_hidden(prev, new, visible, self._anchor, self._velocity).astype(np.float32)
         out[:, 0] = np.clip(out[:, 0], 0, w - 1)
         out[:, 1] = np.clip(out[:, 1], 0, h - 1)
+        self._velocity = out - prev
         self._prev_gray = gray
         self._points = out
         return TrackStep(out.copy(), visible)

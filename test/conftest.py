@@ -1,0 +1,31 @@
+"""Shared test set-up: loopback-only DDS on a private domain, and paths to the bundled bags."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+# DDS must never leave the machine, and parallel runs must not see each other's nodes.
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+os.environ.setdefault('ROS_DOMAIN_ID', str(10 + os.getpid() % 90))
+os.environ.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
+
+import pytest  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+BAGS = ROOT / 'bags'
+TASKS = ('drawer-open-v3', 'door-open-v3', 'button-press-topdown-v3')
+sys.path.insert(0, str(Path(__file__).parent))
+
+
+def bag_summary(path: Path) -> dict:
+    from p2r_ros.sim.dataset import read_summary
+
+    return read_summary(path)
+
+
+@pytest.fixture(scope='session')
+def bags_dir() -> Path:
+    assert BAGS.is_dir(), 'bags/ is missing; regenerate it with the command in bags/README.md'
+    return BAGS

@@ -1,0 +1,197 @@
+"""The core on synthetic scenes with known motion (no ROS)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from synthetic import H, OBJECT, W, episode, render
+
+from p2r_ros.config import scorer_config
+from p2r_ros.core import EpisodeScorer, prepare_demo
+from p2r_ros.core.align import fit_similarity3d, fit_translation2d, umeyama
+from p2r_ros.core.demo import grid_points
+from p2r_ros.core.reward import REWARD_CLASSES, episode_return, make_reward
+from p2r_ros.core.track import make_tracker, track_sequence
+
+START, END = (30.0, 40.0), (80.0, 50.0)
+SIZE = OBJECT.shape[0]
+
+
+def _inside(points: np.ndarray, origin: tuple[float, float], margin: float) -> np.ndarray:
+    x, y = points[:, 0] - origin[0], points[:, 1] - origin[1]
+    return (x >= margin) & (x < SIZE - margin) & (y >= margin) & (y < SIZE - margin)
+
+
+@pytest.fixture(scope='module')
+def demo_frames():
+    return episode(START, END, n=20)
+
+
+def test_tracked_points_stay_within_one_pixel(demo_frames):
+    frames, truth = demo_frames
+    cfg = scorer_config()
+    seeds = grid_points(H, W, 20)
+    tracks, _ = track_sequence(make_tracker(cfg), frames, seeds)
+    # Object points away from the object's border by half an LK window move rigidly with it.
+    interior = _inside(seeds, START, cfg.lk_window_px // 2 + 1)
+    assert interior.sum() >= 6
+    expected = seeds[interior][None] + (truth - truth[0])[:, None, :]
+    err = np.linalg.norm(tracks[:, interior] - expected, axis=2)
+    assert err.max() < 1.0
+
+
+def test_demo_keeps_object_points_and_drops_agent_and_stationary(demo_frames):
+    frames, truth = demo_frames
+    demo = prepare_demo(frames, scorer_config())
+    counts = demo.metadata['counts']
+    assert counts['dropped_agent'] > 0 and counts['dropped_stationary'] > 0
+    first = demo.tracks_2d[0]
+    on_object = _inside(first, START, -1.0)
+    assert on_object.mean() >= 0.8, f'{(~on_object).sum()} of {len(first)} kept points are off the object'
+    assert on_object.sum() >= 10
+    # No kept point starts on the agent.
+    mask0 = frames[0].agent_mask
+    u, v = np.rint(first[:, 0]).astype(int), np.rint(first[:, 1]).astype(int)
+    assert not mask0[v, u].any()
+    assert demo.has_3d and demo.tracks_3d.shape == (20, demo.num_points, 3)
+
+
+def test_similarity3d_recovers_rotation_scale_translation():
+    rng = np.random.default_rng(3)
+    src = rng.uniform(-0.3, 0.3, (60, 3)) + [0, 0, 1.0]
+    angle = np.deg2rad(25)
+    R = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]])
+    axis_mix = np.array([[1, 0, 0], [0, np.cos(0.3), -np.sin(0.3)], [0, np.sin(0.3), np.cos(0.3)]])
+    R = axis_mix @ R
+    s, t = 1.3, np.array([0.1, -0.05, 0.2])
+    dst = s * src @ R.T + t
+    dst[:12] += rng.uniform(-0.5, 0.5, (12, 3))  # 20 % gross outliers
+    fit = fit_similarity3d(src, dst, threshold=0.01)
+    assert np.allclose(fit.R, R, atol=1e-6)
+    assert fit.scale == pytest.approx(s, abs=1e-6)
+    assert np.allclose(fit.t, t, atol=1e-6)
+    assert not fit.inliers[:12].any() and fit.inliers[12:].all()
+    R2, t2, s2 = umeyama(src[12:], dst[12:])
+    assert np.allclose(R2, R) and s2 == pytest.approx(s)
+
+
+def test_translation2d_is_robust_to_outliers():
+    rng = np.random.default_rng(0)
+    src = rng.uniform(0, 100, (30, 2))
+    dst = src + [5.0, -3.0]
+    dst[:5] += 40.0
+    fit = fit_translation2d(src, dst, threshold=2.0)
+    assert np.allclose(fit.t, [5.0, -3.0])
+    assert fit.inliers.sum() == 25
+
+
+@pytest.mark.parametrize('dims', ['3d', '2d'])
+def test_reward_rises_as_object_approaches_goal(demo_frames, dims):
+    frames, _ = demo_frames
+    cfg = scorer_config(point_dims=dims)
+    scorer = EpisodeScorer(prepare_demo(frames, cfg), cfg)
+    rollout, _ = episode((20.0, 45.0), (70.0, 55.0), n=20)
+    record = scorer.score(rollout)
+    assert len(record.rewards) == 20
+    moving = slice(5, None)  # the object starts moving a quarter into the episode
+    assert np.all(np.diff(record.rewards[moving]) > 0), record.rewards
+    assert record.rewards[-1] > -0.02 * (1 if dims == '3d' else 100)
+    assert record.dims == (3 if dims == '3d' else 2)
+
+
+@pytest.mark.parametrize('dims', ['3d', '2d'])
+def test_goal_beats_halfway_beats_wrong_way(demo_frames, dims):
+    frames, _ = demo_frames
+    cfg = scorer_config(point_dims=dims)
+    scorer = EpisodeScorer(prepare_demo(frames, cfg), cfg)
+    full = scorer.score(episode((20.0, 45.0), (70.0, 55.0), n=20)[0]).episode_return
+    half = scorer.score(episode((20.0, 45.0), (70.0, 55.0), n=20, stop_fraction=0.5)[0]).episode_return
+    wrong = scorer.score(episode((20.0, 45.0), (2.0, 40.0), n=20)[0]).episode_return
+    assert full > half > wrong
+
+
+def test_episode_return_is_mean_of_rewards(demo_frames):
+    frames, _ = demo_frames
+    cfg = scorer_config()
+    scorer = EpisodeScorer(prepare_demo(frames, cfg), cfg)
+    rollout, _ = episode((20.0, 45.0), (70.0, 55.0), n=12)
+    first = scorer.start(rollout[0])
+    rewards = [first.reward] + [scorer.step(f) for f in rollout[1:]]
+    record = scorer.end()
+    assert np.allclose(record.rewards, rewards)
+    assert record.episode_return == pytest.approx(sum(rewards) / len(rewards))
+    assert episode_return(np.array(rewards)) == pytest.approx(record.episode_return)
+
+
+@pytest.mark.parametrize('name', sorted(REWARD_CLASSES))
+def test_every_reward_variant_is_incremental_and_prefers_the_goal(demo_frames, name):
+    frames, _ = demo_frames
+    cfg = scorer_config(reward=name)
+    scorer = EpisodeScorer(prepare_demo(frames, cfg), cfg)
+    full = scorer.score(episode((20.0, 45.0), (70.0, 55.0), n=20)[0])
+    wrong = scorer.score(episode((20.0, 45.0), (2.0, 40.0), n=20)[0])
+    assert len(full.rewards) == 20 and np.isfinite(full.rewards).all()
+    assert full.episode_return > wrong.episode_return
+
+
+def test_online_dtw_and_sinkhorn_against_brute_force():
+    rng = np.random.default_rng(1)
+    demo = rng.normal(size=(6, 4, 2))
+    xs = rng.normal(size=(5, 4, 2))
+    dtw = make_reward('dtw', demo)
+    c = np.linalg.norm(xs[:, None] - demo[None], axis=3).mean(axis=2)  # (T, H)
+    D = np.full((6, 7), np.inf)
+    D[0, 0] = 0
+    D = np.full((5, 6), np.inf)
+    for t in range(5):
+        for j in range(6):
+            prev = 0.0 if (t == 0 and j == 0) else min(
+                D[t - 1, j] if t else np.inf, D[t - 1, j - 1] if t and j else np.inf, D[t, j - 1] if j else np.inf)
+            D[t, j] = c[t, j] + prev
+    for t in range(5):
+        assert dtw.step(xs[t]) == pytest.approx(-c[t, int(np.argmin(D[t]))])
+    sk = make_reward('sinkhorn', demo, epsilon=0.05)
+    r = [sk.step(x) for x in xs]
+    assert all(v <= 0 for v in r)
+
+
+def test_memory_is_bounded(demo_frames):
+    frames, _ = demo_frames
+    cfg = scorer_config(max_episode_frames=10, reward='sinkhorn')
+    scorer = EpisodeScorer(prepare_demo(frames, cfg), cfg)
+    rollout, _ = episode((20.0, 45.0), (70.0, 55.0), n=25)
+    scorer.start(rollout[0])
+    for f in rollout[1:]:
+        scorer.step(f)
+    assert len(scorer._reward.rows) == 10  # the sinkhorn history is capped
+    record = scorer.end()
+    assert len(record.rewards) == 10 and record.truncated
+
+
+def test_depth_holes_do_not_break_3d(demo_frames):
+    frames, _ = demo_frames
+    cfg = scorer_config(point_dims='3d')
+    scorer = EpisodeScorer(prepare_demo(frames, cfg), cfg)
+    rollout, _ = episode((20.0, 45.0), (70.0, 55.0), n=20)
+    rng = np.random.default_rng(0)
+    for f in rollout[1:]:
+        holes = rng.random(f.depth.shape) < 0.3
+        f.depth[holes] = np.nan
+        f.depth[rng.random(f.depth.shape) < 0.1] = 0.0
+    rollout[7].depth[:] = np.nan  # one frame without any depth
+    record = scorer.score(rollout)
+    assert np.isfinite(record.rewards).all()
+    assert record.rewards[-1] > record.rewards[0]
+
+
+def test_frame_without_agent_mask_uses_heuristic(demo_frames):
+    frames, _ = episode(START, END, n=20, agent_mask=False)
+    demo = prepare_demo(frames, scorer_config())
+    assert demo.metadata['counts']['agent_from_masks'] == 0
+    on_object = _inside(demo.tracks_2d[0], START, -1.0)
+    assert on_object.mean() >= 0.7
+
+
+def test_render_helper_sanity():
+    f = render((10.0, 10.0), None)
+    assert f.rgb.shape == (H, W, 3) and f.depth.shape == (H, W)
