@@ -148,8 +148,13 @@ class BagFrameReader:
             self._reader.open()
         except Exception as err:  # rosbags raises several unrelated types for broken bags
             self._reader = None
-            msg = f'bag {self.path} cannot be opened ({type(err).__name__}: {err}); it is corrupt or truncated'
-            raise BagError(msg) from err
+            mcaps = [self.path] if self.path.suffix == '.mcap' else sorted(self.path.glob('*.mcap'))
+            if len(mcaps) != 1:
+                msg = f'bag {self.path} cannot be opened ({type(err).__name__}: {err}); it is corrupt or truncated'
+                raise BagError(msg) from err
+            # No summary section (a recording cut short): stream the records that are there.
+            self._reader = StreamingMcap(mcaps[0])
+            self._problem(f'cannot be indexed ({type(err).__name__}: {err}); reading it record by record')
 
     def close(self) -> None:
         if self._reader is not None:
@@ -272,6 +277,60 @@ class BagFrameReader:
             stamp0, rgb0 = pending.popleft()
             self.frame_count += 1
             yield pair(stamp0, rgb0)
+
+
+class _StreamConn:
+    def __init__(self, cid: int, topic: str, msgtype: str) -> None:
+        self.id, self.topic, self.msgtype = cid, topic, msgtype
+
+
+class StreamingMcap:
+    """Reads an MCAP file front to back without its summary (for files cut short).
+
+    Offers the part of rosbags' reader interface that :class:`BagFrameReader` uses:
+    ``connections``, ``messages(connections)``, ``deserialize`` and ``close``. A file that ends
+    mid-record raises at that point, after every complete message before it.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._ts = typestore()
+        self.connections = self._scan()
+
+    def _records(self) -> Iterator[Any]:
+        from mcap.stream_reader import StreamReader
+
+        with self.path.open('rb') as fh:
+            yield from StreamReader(fh, skip_magic=False).records
+
+    def _scan(self) -> list[_StreamConn]:
+        from mcap.records import Channel, Schema
+
+        schemas: dict[int, str] = {}
+        conns: list[_StreamConn] = []
+        try:
+            for rec in self._records():
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = rec.name
+                elif isinstance(rec, Channel):
+                    conns.append(_StreamConn(rec.id, rec.topic, schemas.get(rec.schema_id, '')))
+        except Exception:  # the truncation point; what was scanned stands
+            pass
+        return conns
+
+    def messages(self, connections: Sequence[Any] = ()) -> Iterator[tuple[Any, int, bytes]]:
+        from mcap.records import Message
+
+        by_id = {c.id: c for c in (connections or self.connections)}
+        for rec in self._records():
+            if isinstance(rec, Message) and rec.channel_id in by_id:
+                yield by_id[rec.channel_id], rec.log_time, rec.data
+
+    def deserialize(self, raw: bytes, msgtype: str) -> Any:
+        return self._ts.deserialize_cdr(raw, msgtype)
+
+    def close(self) -> None:
+        pass
 
 
 def read_frames(path: str | Path, topics: BagTopics = BagTopics(), **kwargs: Any) -> list[Frame]:

@@ -1,0 +1,23 @@
+"""Building rclpy sensor_msgs from numpy frames (test helper)."""
+
+from __future__ import annotations
+
+import numpy as np
+from sensor_msgs.msg import CameraInfo, Image
+
+from p2r_ros.io.images import image_fields
+
+
+def image(arr: np.ndarray, encoding: str, stamp_ns: int) -> Image:
+    f = image_fields(arr, encoding)
+    msg = Image(height=f['height'], width=f['width'], encoding=f['encoding'], is_bigendian=f['is_bigendian'],
+                step=f['step'], data=f['data'])
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    msg.header.frame_id = 'camera'
+    return msg
+
+
+def camera_info(K: np.ndarray, h: int, w: int, stamp_ns: int) -> CameraInfo:
+    msg = CameraInfo(height=h, width=w, k=[float(x) for x in K.ravel()])
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    return msg
