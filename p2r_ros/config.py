@@ -140,6 +140,8 @@ NODE_PARAMETERS: tuple[ParamSpec, ...] = (
               'colour image.', low=0.0, high=10.0, unit='s'),
     ParamSpec('sync_timeout_s', 0.5, 'How long a colour image waits for its depth and mask before it is '
               'dropped.', low=0.0, high=60.0, unit='s'),
+    ParamSpec('max_frame_age_s', 1.0, 'An episode starts only on a frame received at most this long ago.',
+              low=0.01, high=3600.0, unit='s'),
     ParamSpec('frame_queue_size', 2, 'Frames waiting for the worker thread; newer frames push out older '
               'ones, which are counted as dropped.', low=1, high=1000),
     ParamSpec('publish_debug_image', False, 'Publish ~/debug_image with matched and tracked points.'),

@@ -268,7 +268,13 @@ class RewardNode(Node):
         with self._lock:
             self._latest = group
             scorer = self.scorer
-            if scorer is None or not scorer.active or group.stamp_ns <= self._episode_first_stamp:
+            if scorer is None or not scorer.active:
+                return
+            if group.stamp_ns <= self._episode_first_stamp:
+                self.counters['frames_rejected'] += 1
+                self._episode_frames_rejected += 1
+                self._episode_last_error = ('a frame is stamped no later than the episode\'s first frame; '
+                                            'was the camera clock reset?')
                 return
             try:
                 frame = self._to_frame(group)
@@ -323,8 +329,13 @@ class RewardNode(Node):
                 return response
             group = self._latest
             if group is None:
-                pending = self._queue_pending_group()
-                group = pending
+                group = self._queue_pending_group()
+            max_age = self.node_cfg.max_frame_age_s
+            if group is not None and (self._now_ns() - group.received_ns) / 1e9 > max_age:
+                age = (self._now_ns() - group.received_ns) / 1e9
+                response.message = (f'the newest camera frame arrived {age:.1f} s ago (more than max_frame_age_s = '
+                                    f'{max_age:g} s); is the camera still publishing?')
+                return response
             if group is None:
                 response.message = ('no camera frame received yet on color/image_raw'
                                     + (' (with depth/image_raw)' if self.node_cfg.use_depth else '')
@@ -369,6 +380,7 @@ class RewardNode(Node):
                 return response
             record = scorer.end()
             self._episode_first_stamp = -1
+            self._latest = None  # the next episode starts on a frame that arrives after this one ended
             rejected, last_error = self._episode_frames_rejected, self._episode_last_error
         self.return_pub.publish(Float32(data=float(record.episode_return)))
         response.success = True

@@ -1,0 +1,130 @@
+"""End to end over real DDS (loopback): the node and p2r-play run as their own processes."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+import rclpy
+from conftest import BAGS
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.executors import SingleThreadedExecutor
+from std_msgs.msg import Float32
+from std_srvs.srv import Trigger
+
+from p2r_ros.config import scorer_config
+from p2r_ros.core import EpisodeScorer, load_demo_npz, save_demo
+from p2r_ros.io.bag import read_frames
+from p2r_ros.io.demo_source import load_demo
+
+TASK = 'drawer-open-v3'
+CAMERA = ['/camera/color/image_raw', '/camera/depth/image_raw', '/camera/color/camera_info', '/camera/agent_mask']
+REMAPS = ['-r', 'color/image_raw:=/camera/color/image_raw', '-r', 'depth/image_raw:=/camera/depth/image_raw',
+          '-r', 'color/camera_info:=/camera/color/camera_info', '-r', 'agent_mask:=/camera/agent_mask']
+
+
+@pytest.fixture(scope='module')
+def demo_npz(tmp_path_factory):
+    path = tmp_path_factory.mktemp('e2e') / 'demo.npz'
+    save_demo(load_demo(BAGS / TASK / 'demo_00', scorer_config()), path)
+    return path
+
+
+@pytest.fixture(scope='module')
+def node_process(demo_npz, tmp_path_factory):
+    log = (tmp_path_factory.mktemp('node_log') / 'node.log').open('w')
+    proc = subprocess.Popen([sys.executable, '-m', 'p2r_ros.node', '--ros-args', '-p', f'demo_path:={demo_npz}',
+                             *REMAPS], env=dict(os.environ), stdout=log, stderr=subprocess.STDOUT, text=True)
+    proc.log_path = log.name
+    yield proc
+    proc.terminate()  # only the process this test started
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
+@pytest.fixture(scope='module')
+def client():
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node('e2e_client', context=ctx)
+    node.executor_ = SingleThreadedExecutor(context=ctx)
+    node.executor_.add_node(node)
+    node.diagnostics = []
+    node.create_subscription(DiagnosticArray, '/diagnostics', lambda m: node.diagnostics.append(
+        {kv.key: kv.value for kv in m.status[0].values}), 10)
+    yield node
+    node.executor_.shutdown()
+    node.destroy_node()
+    rclpy.shutdown(context=ctx)
+
+
+def _call(node, cli, timeout=10.0):
+    fut = cli.call_async(Trigger.Request())
+    node.executor_.spin_until_future_complete(fut, timeout_sec=timeout)
+    assert fut.done(), 'service call timed out'
+    return fut.result()
+
+
+def _play_episode(client, bag):
+    rewards, returns = [], []
+    s1 = client.create_subscription(Float32, '/p2r_reward/reward', lambda m: rewards.append(m.data), 500)
+    s2 = client.create_subscription(Float32, '/p2r_reward/episode_return', lambda m: returns.append(m.data), 10)
+    start = client.create_client(Trigger, '/p2r_reward/start_episode')
+    end = client.create_client(Trigger, '/p2r_reward/end_episode')
+    assert start.wait_for_service(timeout_sec=30) and end.wait_for_service(timeout_sec=30)
+    player = subprocess.Popen([sys.executable, '-m', 'p2r_ros.cli.play', str(bag), '--rate', '0.5',
+                               '--hold-first', '4', '--topics', *CAMERA], stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 30
+        while True:  # the node refuses to start until the first frame is there
+            r = _call(client, start)
+            if r.success:
+                break
+            assert 'no camera frame received yet' in r.message or 'still loading' in r.message, r.message
+            assert time.monotonic() < deadline, r.message
+            time.sleep(0.2)
+        while player.poll() is None:
+            client.executor_.spin_once(timeout_sec=0.05)
+        out = player.stdout.read()
+        assert player.returncode == 0, out
+        t_end = time.monotonic() + 1.0
+        while time.monotonic() < t_end:
+            client.executor_.spin_once(timeout_sec=0.05)
+        r = _call(client, end)
+        assert r.success, r.message
+        t_end = time.monotonic() + 5.0
+        while not returns and time.monotonic() < t_end:
+            client.executor_.spin_once(timeout_sec=0.05)
+    finally:
+        if player.poll() is None:
+            player.kill()
+        client.destroy_subscription(s1)
+        client.destroy_subscription(s2)
+        client.destroy_client(start)
+        client.destroy_client(end)
+    return rewards, returns
+
+
+def test_live_rewards_match_offline_and_rank_success_first(node_process, client, demo_npz):
+    scorer = EpisodeScorer(load_demo_npz(demo_npz), scorer_config())
+    results = {}
+    for name in ('rollout_000', 'rollout_001'):  # success, failure (see bags/README.md)
+        bag = BAGS / TASK / name
+        frames = read_frames(bag)
+        rewards, returns = _play_episode(client, bag)
+        assert node_process.poll() is None, open(node_process.log_path).read()
+        diag = client.diagnostics[-1] if client.diagnostics else {}
+        assert len(rewards) == len(frames), (f'{len(rewards)} rewards for {len(frames)} frames played; '
+                                             f'node diagnostics {diag}; node log:\n' + open(node_process.log_path).read())
+        offline = scorer.score(frames)
+        assert len(returns) == 1
+        assert returns[0] == pytest.approx(offline.episode_return, abs=1e-4)
+        results[name] = returns[0]
+    assert results['rollout_000'] > results['rollout_001']
