@@ -21,6 +21,9 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument('--size', type=int, default=128, help='image width and height, px (default 128)')
     p.add_argument('--stride', type=int, default=2, help='record every STRIDE-th sim step (default 2)')
     p.add_argument('--max-steps', type=int, default=150, help='sim steps per episode (default 150)')
+    p.add_argument('--fovy', type=float, default=None, help='vertical field of view override, degrees')
+    p.add_argument('--aim-at-object', action='store_true',
+                   help='turn the camera, from where it stands, to look at the task object')
     p.add_argument('--depth-encoding', default='16UC1', choices=('16UC1', '32FC1'),
                    help='16UC1 millimetres (default, smaller) or 32FC1 metres')
 
@@ -60,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
         summary = record_episode(EpisodeSpec(
             task=args.task, out=args.out, seed=args.seed, mode=args.mode, params=params, camera=args.camera,
             width=args.size, height=args.size, stride=args.stride, max_steps=args.max_steps,
-            depth_encoding=args.depth_encoding))
+            depth_encoding=args.depth_encoding, fovy=args.fovy, aim_at_object=args.aim_at_object))
         print(json.dumps(summary))
         return 0
     from p2r_ros.sim.dataset import build_dataset, plan_dataset
@@ -68,7 +71,8 @@ def main(argv: list[str] | None = None) -> int:
     specs = plan_dataset(args.tasks, args.episodes, args.out, demos=args.demos, seed=args.seed,
                          camera=args.camera, rollout_camera=args.rollout_camera, size=args.size,
                          stride=args.stride, max_steps=args.max_steps, depth_encoding=args.depth_encoding,
-                         schedule=args.schedule, appearance_gap=args.appearance_gap)
+                         schedule=args.schedule, appearance_gap=args.appearance_gap, fovy=args.fovy,
+                         aim_at_object=args.aim_at_object)
     results = build_dataset(specs, args.out, workers=args.workers)
     errors = [r for r in results if 'error' in r]
     for r in errors:

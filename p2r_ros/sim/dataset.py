@@ -23,13 +23,14 @@ from p2r_ros.sim.recorder import EpisodeSpec
 def plan_dataset(tasks: Sequence[str], episodes: int, out: str | Path, *, demos: int = 1, seed: int = 0,
                  camera: str = 'corner3', rollout_camera: str | None = None, size: int = 128, stride: int = 2,
                  max_steps: int = 150, depth_encoding: str = '16UC1', schedule: str = 'mixed',
-                 appearance_gap: bool = False) -> list[EpisodeSpec]:
+                 appearance_gap: bool = False, fovy: float | None = None,
+                 aim_at_object: bool = False) -> list[EpisodeSpec]:
     """The specs of a dataset, deterministic in its arguments."""
     out = Path(out)
     specs = []
     for ti, task in enumerate(tasks):
         common = dict(task=task, width=size, height=size, stride=stride, max_steps=max_steps,
-                      depth_encoding=depth_encoding)
+                      depth_encoding=depth_encoding, fovy=fovy, aim_at_object=aim_at_object)
         for d in range(demos):
             specs.append(EpisodeSpec(out=str(out / task / f'demo_{d:02d}'), seed=seed + 10_000 * (ti + 1) + d,
                                      mode='expert', camera=camera, role='demo', **common))

@@ -54,6 +54,10 @@ class EpisodeSpec:
     depth_encoding: str = '32FC1'
     appearance: dict[str, Any] = field(default_factory=dict)
     role: str = 'rollout'
+    #: Vertical field of view override, degrees (None keeps the camera's own), and whether to turn
+    #: the camera, from where it stands, to look at the task object (a camera set up for the task).
+    fovy: float | None = None
+    aim_at_object: bool = False
 
 
 def _make_env(task: str, seed: int) -> Any:
@@ -120,6 +124,23 @@ def _object_local_points(model: Any, bodies: list[int]) -> tuple[np.ndarray, np.
             geoms.append(g)
             pts.append(np.vstack([c, c + signs * half]))
     return np.array(geoms, int), np.array(pts, np.float64).reshape(-1, 9, 3)
+
+
+def aim_camera(model: Any, cam_id: int, target: np.ndarray, fovy: float | None) -> None:
+    """Turn a world-fixed camera to look at ``target`` (world, m), keeping its position and up = +z."""
+    import mujoco
+
+    pos = model.cam_pos[cam_id].copy()
+    z = pos - np.asarray(target, np.float64)  # MuJoCo cameras look along -z
+    z /= np.linalg.norm(z)
+    x = np.cross([0.0, 0.0, 1.0], z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, np.stack([x, y, z], axis=1).ravel())
+    model.cam_quat[cam_id] = quat
+    if fovy is not None:
+        model.cam_fovy[cam_id] = float(fovy)
 
 
 def _apply_appearance(model: Any, appearance: dict[str, Any], objects: list[int]) -> None:
@@ -235,6 +256,17 @@ def record_episode(spec: EpisodeSpec | dict[str, Any]) -> dict[str, Any]:
     objects = object_bodies(model, agent)
     _apply_appearance(model, spec.appearance, objects)
     geoms, local = _object_local_points(model, objects)
+    if spec.aim_at_object or spec.fovy is not None:
+        cam_id = model.camera(spec.camera).id
+        if model.cam_bodyid[cam_id] != 0:
+            raise ValueError(f'camera {spec.camera} moves with a body; aim_at_object and fovy need a fixed camera')
+        if spec.aim_at_object:
+            aim_camera(model, cam_id, np.asarray(env.obj_init_pos, np.float64), spec.fovy)
+        else:
+            model.cam_fovy[cam_id] = float(spec.fovy)
+        import mujoco
+
+        mujoco.mj_forward(model, data)
     cam = Camera(model, spec.camera, spec.width, spec.height)
     cam.update_flip(data)
     ts = typestore()
@@ -311,6 +343,7 @@ def record_episode(spec: EpisodeSpec | dict[str, Any]) -> dict[str, Any]:
             'success': bool(successes[-1]), 'ever_success': bool(any(successes)),
             'env_return': float(np.mean(rewards)), 'frames': frames, 'sim_version': SIM_VERSION,
             'hard': spec.mode in ('offset_target', 'stop_short', 'wrong_way'),
+            'fovy': spec.fovy, 'aim_at_object': spec.aim_at_object,
         }
         writer.set_custom_data('p2r_sim', json.dumps(summary))
     cam.close()

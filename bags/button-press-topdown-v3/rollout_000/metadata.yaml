@@ -5,8 +5,8 @@ rosbag2_bagfile_information:
     p2r_sim: '{"task": "button-press-topdown-v3", "mode": "expert", "params": {},
       "seed": 30100, "camera": "corner3", "width": 128, "height": 128, "stride": 3,
       "max_steps": 150, "depth_encoding": "16UC1", "appearance": {}, "role": "rollout",
-      "success": true, "ever_success": true, "env_return": 3.7147182881833314, "frames":
-      51, "sim_version": "1", "hard": false}'
+      "success": true, "ever_success": true, "env_return": 3.7147182881852117, "frames":
+      51, "sim_version": "1", "hard": false, "fovy": 30.0, "aim_at_object": true}'
   duration:
     nanoseconds: 1875000000
   files:

@@ -5,8 +5,8 @@ rosbag2_bagfile_information:
     p2r_sim: '{"task": "button-press-topdown-v3", "mode": "wrong_way", "params": {},
       "seed": 30103, "camera": "corner3", "width": 128, "height": 128, "stride": 3,
       "max_steps": 150, "depth_encoding": "16UC1", "appearance": {}, "role": "rollout",
-      "success": false, "ever_success": false, "env_return": 2.309012613284203, "frames":
-      51, "sim_version": "1", "hard": true}'
+      "success": false, "ever_success": false, "env_return": 2.3090126132842026, "frames":
+      51, "sim_version": "1", "hard": true, "fovy": 30.0, "aim_at_object": true}'
   duration:
     nanoseconds: 1875000000
   files:

@@ -5,8 +5,8 @@ rosbag2_bagfile_information:
     p2r_sim: '{"task": "door-open-v3", "mode": "expert", "params": {}, "seed": 20100,
       "camera": "corner3", "width": 128, "height": 128, "stride": 3, "max_steps":
       150, "depth_encoding": "16UC1", "appearance": {}, "role": "rollout", "success":
-      true, "ever_success": true, "env_return": 6.928024199581447, "frames": 51, "sim_version":
-      "1", "hard": false}'
+      true, "ever_success": true, "env_return": 6.9280498517113305, "frames": 51,
+      "sim_version": "1", "hard": false, "fovy": 30.0, "aim_at_object": true}'
   duration:
     nanoseconds: 1875000000
   files:

@@ -5,8 +5,8 @@ rosbag2_bagfile_information:
     p2r_sim: '{"task": "door-open-v3", "mode": "noisy", "params": {"sigma": 0.1},
       "seed": 20102, "camera": "corner3", "width": 128, "height": 128, "stride": 3,
       "max_steps": 150, "depth_encoding": "16UC1", "appearance": {}, "role": "rollout",
-      "success": true, "ever_success": true, "env_return": 6.394606429757989, "frames":
-      51, "sim_version": "1", "hard": false}'
+      "success": true, "ever_success": true, "env_return": 6.394647330977808, "frames":
+      51, "sim_version": "1", "hard": false, "fovy": 30.0, "aim_at_object": true}'
   duration:
     nanoseconds: 1875000000
   files:

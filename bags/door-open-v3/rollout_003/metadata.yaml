@@ -5,8 +5,8 @@ rosbag2_bagfile_information:
     p2r_sim: '{"task": "door-open-v3", "mode": "wrong_way", "params": {}, "seed":
       20103, "camera": "corner3", "width": 128, "height": 128, "stride": 3, "max_steps":
       150, "depth_encoding": "16UC1", "appearance": {}, "role": "rollout", "success":
-      false, "ever_success": false, "env_return": 0.8358102773789602, "frames": 51,
-      "sim_version": "1", "hard": true}'
+      false, "ever_success": false, "env_return": 0.8358102773789604, "frames": 51,
+      "sim_version": "1", "hard": true, "fovy": 30.0, "aim_at_object": true}'
   duration:
     nanoseconds: 1875000000
   files:

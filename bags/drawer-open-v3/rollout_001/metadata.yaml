@@ -5,8 +5,8 @@ rosbag2_bagfile_information:
     p2r_sim: '{"task": "drawer-open-v3", "mode": "stop_after", "params": {"k": 31},
       "seed": 10101, "camera": "corner3", "width": 128, "height": 128, "stride": 3,
       "max_steps": 150, "depth_encoding": "16UC1", "appearance": {}, "role": "rollout",
-      "success": false, "ever_success": false, "env_return": 2.656663602162449, "frames":
-      51, "sim_version": "1", "hard": false}'
+      "success": false, "ever_success": false, "env_return": 2.6566636021624483, "frames":
+      51, "sim_version": "1", "hard": false, "fovy": 30.0, "aim_at_object": true}'
   duration:
     nanoseconds: 1875000000
   files:
