@@ -46,7 +46,13 @@ def expert_for(task: str) -> Any:
 
 def make_policy(task: str, mode: str, params: dict[str, Any], rng: np.random.Generator,
                 env: Any) -> Callable[[np.ndarray, int], np.ndarray]:
-    """``policy(obs, step) -> action (4,)`` for ``mode`` (see the module doc)."""
+    """``policy(obs, step) -> action (4,)`` in [-1, 1] for ``mode`` (see the module doc)."""
+    raw = _make_raw_policy(task, mode, params, rng, env)
+    return lambda obs, t: np.clip(raw(obs, t), -1.0, 1.0).astype(np.float32)
+
+
+def _make_raw_policy(task: str, mode: str, params: dict[str, Any], rng: np.random.Generator,
+                     env: Any) -> Callable[[np.ndarray, int], np.ndarray]:
     expert = expert_for(task)
     hold = {'action': None}
 

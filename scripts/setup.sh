@@ -1,0 +1,44 @@
+#!/usr/bin/env bash
+# Set up p2r_ros on a fresh Debian machine: system libraries for headless MuJoCo, a Python 3.11
+# venv in .venv with the pinned stack, and the package itself (editable).
+#   bash scripts/setup.sh            # runtime
+#   bash scripts/setup.sh --test     # + test tools (pytest, mcap readers, Ray, colcon, torch CPU, timm)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+want_test=0
+for a in "$@"; do [ "$a" = "--test" ] && want_test=1; done
+
+apt_install() {
+  local missing=()
+  for p in "$@"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
+  [ ${#missing[@]} -eq 0 ] && return 0
+  local sudo=""; [ "$(id -u)" -ne 0 ] && sudo="sudo"
+  $sudo apt-get update -qq
+  $sudo apt-get install -y -qq "${missing[@]}"
+}
+# OSMesa renders MuJoCo on the CPU; where a release lacks it, EGL (Mesa) is the fallback the recorder picks.
+if apt-cache show libosmesa6 >/dev/null 2>&1 || dpkg -s libosmesa6 >/dev/null 2>&1; then
+  apt_install libosmesa6 libgl1
+else
+  apt_install libegl1 libegl-mesa0 libgl1
+fi
+
+PY=${PYTHON:-}
+if [ -z "$PY" ]; then
+  for c in python3.11 "$HOME/.pyenv/versions/3.11.7/bin/python3.11"; do
+    if command -v "$c" >/dev/null 2>&1; then PY=$c; break; fi
+  done
+fi
+if [ -z "$PY" ]; then
+  apt_install python3.11 python3.11-venv
+  PY=python3.11
+fi
+[ -x .venv/bin/python ] || "$PY" -m venv .venv
+. .venv/bin/activate
+python -m pip install -q --upgrade pip setuptools wheel
+python -m pip install -q -r requirements.txt
+if [ "$want_test" = 1 ]; then
+  python -m pip install -q -r requirements-test.txt
+fi
+python -m pip install -q --no-deps -e .
+echo "p2r_ros is set up in $(pwd)/.venv"

@@ -1,0 +1,48 @@
+"""The sim recorder: `p2r-sim dataset` for one task and 4 episodes, read back."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+from p2r_ros.io.bag import read_frames, read_scalars
+from p2r_ros.sim.dataset import read_summary
+from p2r_ros.sim.policies import MODES, make_policy
+
+
+def test_dataset_one_task_four_episodes(tmp_path):
+    out = tmp_path / 'ds'
+    cmd = [sys.executable, '-m', 'p2r_ros.cli.sim', 'dataset', '--tasks', 'drawer-open-v3', '--episodes', '4',
+           '--out', str(out), '--workers', '2', '--stride', '5', '--size', '64', '--max-steps', '120']
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stdout + res.stderr
+    index = json.loads((out / 'index.json').read_text())
+    assert len(index['episodes']) == 5 and index['generation_seconds'] > 0
+    demo = read_summary(out / 'drawer-open-v3' / 'demo_00')
+    assert demo['mode'] == 'expert' and demo['success'] and demo['role'] == 'demo'
+    modes = [read_summary(out / 'drawer-open-v3' / f'rollout_{i:03d}')['mode'] for i in range(4)]
+    assert modes == ['expert', 'stop_after', 'offset_target', 'noisy']
+    hard = read_summary(out / 'drawer-open-v3' / 'rollout_002')
+    assert hard['hard'] and len(hard['params']['offset']) == 3
+    frames = read_frames(out / 'drawer-open-v3' / 'rollout_001')
+    assert len(frames) == 120 // 5 + 1 and frames[0].rgb.shape == (64, 64, 3)
+    assert len(read_scalars(out / 'drawer-open-v3' / 'rollout_001', '/sim/reward')) == 120
+    # Resumable: a second run records nothing.
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0 and '5 episodes already recorded, 0 to record' in res.stdout
+
+
+def test_every_mode_has_a_policy():
+    import numpy as np
+
+    from p2r_ros.sim.recorder import _make_env
+
+    env = _make_env('window-open-v3', 1)
+    obs, _ = env.reset()
+    rng = np.random.default_rng(0)
+    params = {'noisy': {'sigma': 0.3}, 'stop_after': {'k': 3}, 'stop_short': {'k': 3},
+              'offset_target': {'offset': [0.05, 0, 0]}}
+    for mode in MODES:
+        action = make_policy('window-open-v3', mode, params.get(mode, {}), rng, env)(obs, 0)
+        assert action.shape == (4,) and np.all(np.abs(action) <= 1.0 + 1e-6)
