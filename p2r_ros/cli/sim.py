@@ -19,6 +19,8 @@ DEFAULT_TASKS = ('drawer-open-v3', 'door-open-v3', 'button-press-topdown-v3', 'w
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument('--camera', default='corner3', help='MuJoCo camera name (default corner3)')
     p.add_argument('--size', type=int, default=128, help='image width and height, px (default 128)')
+    p.add_argument('--width', type=int, default=None, help='image width, px (overrides --size)')
+    p.add_argument('--height', type=int, default=None, help='image height, px (overrides --size)')
     p.add_argument('--stride', type=int, default=2, help='record every STRIDE-th sim step (default 2)')
     p.add_argument('--max-steps', type=int, default=150, help='sim steps per episode (default 150)')
     p.add_argument('--fovy', type=float, default=None, help='vertical field of view override, degrees')
@@ -62,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         summary = record_episode(EpisodeSpec(
             task=args.task, out=args.out, seed=args.seed, mode=args.mode, params=params, camera=args.camera,
-            width=args.size, height=args.size, stride=args.stride, max_steps=args.max_steps,
+            width=args.width or args.size, height=args.height or args.size, stride=args.stride, max_steps=args.max_steps,
             depth_encoding=args.depth_encoding, fovy=args.fovy, aim_at_object=args.aim_at_object))
         print(json.dumps(summary))
         return 0

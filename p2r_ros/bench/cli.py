@@ -1,0 +1,113 @@
+"""``p2r-bench``: benchmarks that print figures (never timed assertions).
+
+    p2r-bench quality  --data .cache/bench --tiers A B C --report docs/benchmarks.md
+    p2r-bench quality  --quick --data bags            # the plumbing check the tests run
+    p2r-bench latency                                 # 640x480 RGB-D, node vs a bare rclpy subscriber
+    p2r-bench throughput --data .cache/bench/tierA    # rescoring fps vs the decode-only floor
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from p2r_ros.cli.common import cli_errors
+
+
+def _generate(data: Path, tier: str, episodes: int, demos: int) -> None:
+    from p2r_ros.cli.sim import main as sim_main
+
+    extra = {'A': [], 'B': ['--rollout-camera', 'corner2'], 'C': ['--appearance-gap']}[tier]
+    rc = sim_main(['dataset', '--episodes', str(episodes), '--demos', str(demos), '--stride', '2',
+                   '--out', str(data / f'tier{tier}'), '--workers', '2', *extra])
+    if rc:
+        raise SystemExit(rc)
+
+
+@cli_errors('p2r-bench')
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog='p2r-bench', description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest='cmd', required=True)
+    q = sub.add_parser('quality', help='reward quality against the simulator (docs/benchmarks.md)')
+    q.add_argument('--data', default='.cache/bench', help='folder of tierA/ tierB/ tierC/ datasets')
+    q.add_argument('--tiers', nargs='+', default=['A', 'B', 'C'], choices=['A', 'B', 'C'])
+    q.add_argument('--generate', action='store_true', help='record missing datasets first (p2r-sim dataset)')
+    q.add_argument('--episodes', type=int, default=54)
+    q.add_argument('--demos', type=int, default=3)
+    q.add_argument('--methods', nargs='+', default=None)
+    q.add_argument('--workers', type=int, default=2)
+    q.add_argument('--report', default=None, help='write the Markdown report here')
+    q.add_argument('--json', default=None, help='write raw results here')
+    q.add_argument('--quick', action='store_true', help='treat --data as one dataset; P2R only; print AP per task')
+    lat = sub.add_parser('latency', help='live latency and sustained rate (640x480 RGB-D)')
+    lat.add_argument('--cache', default='.cache/bench/latency')
+    lat.add_argument('--seconds', type=float, default=4.0, help='publishing time per rate')
+    lat.add_argument('--json', default=None)
+    th = sub.add_parser('throughput', help='offline rescoring fps vs the decode-only floor')
+    th.add_argument('--data', default='.cache/bench/tierA')
+    th.add_argument('--max-bags', type=int, default=24)
+    th.add_argument('--json', default=None)
+    args = parser.parse_args(argv)
+
+    if args.cmd == 'quality':
+        from p2r_ros.bench.quality import DEFAULT_METHODS, evaluate_tier, summarize
+
+        methods = tuple(args.methods or DEFAULT_METHODS)
+        data = Path(args.data)
+        if args.quick:
+            tier = evaluate_tier(data, methods=tuple(args.methods or ('p2r',)), workers=args.workers)
+            for t in tier['tasks']:
+                for m, v in t['methods'].items():
+                    print(f'{t["task"]} {m}: AP {v["all"]["ap"]:.3f} spearman_episode '
+                          f'{v["all"]["spearman_episode"]:.3f}')
+            if args.json:
+                Path(args.json).write_text(json.dumps(tier, indent=1))
+            return 0
+        tiers = {}
+        for key in args.tiers:
+            d = data / f'tier{key}'
+            if not (d / 'index.json').is_file():
+                if not args.generate:
+                    print(f'p2r-bench: {d} is missing; run with --generate to record it', file=sys.stderr)
+                    return 2
+                _generate(data, key, args.episodes, args.demos)
+            print(f'tier {key}: evaluating {d}', flush=True)
+            tiers[key] = evaluate_tier(d, methods=methods, workers=args.workers)
+            s = summarize(tiers[key])
+            for m in methods:
+                a = s[m]['all']
+                print(f'  {m:14s} AP {a["ap"]:.3f}  rho_ep {a["spearman_episode"]:.3f}  rho_step {a["spearman_step"]:.3f}')
+        if args.json:
+            Path(args.json).write_text(json.dumps(tiers, indent=1))
+        if args.report:
+            from p2r_ros.bench.report import write_report
+
+            cmd = 'p2r-bench quality --data {} --tiers {} --generate --report {}'.format(
+                args.data, ' '.join(args.tiers), args.report)
+            print(f'report: {write_report(tiers, Path(args.report), cmd)}')
+        return 0
+    if args.cmd == 'latency':
+        from p2r_ros.bench.latency import run
+
+        res = run(Path(args.cache), seconds=args.seconds)
+        print(json.dumps(res, indent=1))
+        if args.json:
+            Path(args.json).write_text(json.dumps(res, indent=1))
+        return 0
+    from p2r_ros.bench.throughput import run as run_tp
+
+    t0 = time.time()
+    res = run_tp(Path(args.data), Path('.cache/bench'), max_bags=args.max_bags)
+    res['seconds'] = time.time() - t0
+    print(json.dumps(res, indent=1))
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

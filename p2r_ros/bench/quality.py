@@ -1,0 +1,220 @@
+"""Reward-quality benchmark on Meta-World: P2R and its variants against baselines, an oracle and the
+simulator's own reward, per task and domain-gap tier.
+
+A tier is a dataset made by ``p2r-sim dataset`` (``OUT/<task>/demo_XX``, ``rollout_XXX``). For each
+task and each demo, every method scores every rollout; the metrics (AP of the episode return for
+success, Spearman of the episode return with the env's return, pooled per-step Spearman with the
+env's reward, the same on the hard near-miss subset) are averaged over the demos.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from p2r_ros.bench.metrics import average_precision, resample, spearman, success_gap
+from p2r_ros.config import scorer_config
+from p2r_ros.core.align import fit_similarity3d
+from p2r_ros.core.demo import prepare_demo
+from p2r_ros.core.episode import EpisodeScorer
+from p2r_ros.core.reward import episode_return, pointwise_distance
+from p2r_ros.errors import P2RError
+
+#: name -> (kind, scorer overrides, description)
+METHODS: dict[str, tuple[str, dict[str, Any], str]] = {
+    'p2r': ('p2r', {}, 'P2R, default config (3-D, goal distance, agent masks, ncc matcher)'),
+    'p2r_2d': ('p2r', {'point_dims': '2d'}, 'P2R with 2-D points (pixels)'),
+    'p2r_delta': ('p2r', {'reward': 'goal_distance_delta'}, 'P2R, goal-distance delta'),
+    'p2r_dtw': ('p2r', {'reward': 'dtw'}, 'P2R, DTW'),
+    'p2r_sinkhorn': ('p2r', {'reward': 'sinkhorn'}, 'P2R, Sinkhorn OT (ROT-style)'),
+    'p2r_nomask': ('p2r', {'use_agent_mask': False}, 'P2R without agent masks (motion-onset heuristic)'),
+    'p2r_sift': ('p2r', {'matcher': 'sift'}, 'P2R with the SIFT matcher'),
+    'hudor_plus': ('p2r', {'reward': 'hudor'}, 'HuDOR+: mean-displacement difference on P2R\'s points'),
+    'pixel_mse': ('pixel_mse', {}, 'minus the pixel MSE to the demo\'s last frame'),
+    'oracle': ('oracle', {}, 'goal distance on true 3-D object points from the sim state'),
+    'env': ('env', {}, 'the simulator\'s engineered reward (reference)'),
+}
+DEFAULT_METHODS = tuple(METHODS)
+
+
+@dataclass
+class Episode:
+    name: str
+    frames: list
+    env_rewards: np.ndarray  # (L,) env reward at each frame's step
+    success: bool
+    hard: bool
+    env_return: float
+    mode: str
+    objects: list  # per frame (m, 3) true object points, camera frame
+
+
+def _read_clouds(path: Path) -> list[np.ndarray]:
+    from rosbags.highlevel import AnyReader
+
+    from p2r_ros.io.bag import typestore
+
+    out = []
+    with AnyReader([path], default_typestore=typestore()) as reader:
+        conns = [c for c in reader.connections if c.topic == '/sim/object_points']
+        for conn, _, raw in reader.messages(connections=conns):
+            msg = reader.deserialize(raw, conn.msgtype)
+            out.append(np.frombuffer(bytes(msg.data), '<f4').reshape(-1, 3).astype(np.float64))
+    return out
+
+
+def load_episode(path: Path) -> Episode:
+    from p2r_ros.io.bag import read_frames, read_scalars
+    from p2r_ros.sim.dataset import read_summary
+
+    summary = read_summary(path)
+    frames = read_frames(path)
+    env = dict(read_scalars(path, '/sim/reward'))
+    first = min(env) if env else None
+    rewards = np.array([env.get(f.stamp_ns, env[first] if first is not None else np.nan) for f in frames])
+    return Episode(path.name, frames, rewards, bool(summary['success']), bool(summary.get('hard')),
+                   float(summary['env_return']), summary['mode'], _read_clouds(path))
+
+
+def _pixel_mse(demo: Episode, ep: Episode) -> np.ndarray:
+    import cv2
+
+    goal = cv2.cvtColor(demo.frames[-1].rgb, cv2.COLOR_RGB2GRAY).astype(np.float64) / 255.0
+    out = []
+    for f in ep.frames:
+        g = cv2.cvtColor(f.rgb, cv2.COLOR_RGB2GRAY).astype(np.float64) / 255.0
+        if g.shape != goal.shape:
+            g = cv2.resize(g, goal.shape[::-1])
+        out.append(-float(np.mean((g - goal) ** 2)))
+    return np.array(out)
+
+
+def _oracle(demo: Episode, ep: Episode) -> np.ndarray:
+    goal = demo.objects[-1]
+    fit = fit_similarity3d(ep.objects[0], demo.objects[0], threshold=0.01)
+    return np.array([-pointwise_distance(fit.apply(x), goal) for x in ep.objects])
+
+
+def evaluate_task(task_dir: str, methods: tuple[str, ...] = DEFAULT_METHODS,
+                  max_demos: int = 3) -> dict[str, Any]:
+    """Score every rollout of one task against each of its demos with each method."""
+    task_dir = Path(task_dir)
+    t0 = time.monotonic()
+    demos = [load_episode(p) for p in sorted(task_dir.glob('demo_*'))[:max_demos]]
+    rollouts = [load_episode(p) for p in sorted(task_dir.glob('rollout_*'))]
+    t_load = time.monotonic() - t0
+    per_method: dict[str, list[dict[str, Any]]] = {m: [] for m in methods}
+    errors: list[str] = []
+    for d in demos:
+        for m in methods:
+            kind, overrides, _ = METHODS[m]
+            curves: list[np.ndarray] = []
+            try:
+                if kind == 'p2r':
+                    cfg = scorer_config(overrides)
+                    demo = prepare_demo(d.frames, cfg)
+                    scorer = EpisodeScorer(demo, cfg)
+                    for ep in rollouts:
+                        try:
+                            curves.append(scorer.score(ep.frames).rewards)
+                        except P2RError as err:
+                            errors.append(f'{m} {d.name} {ep.name}: {err}')
+                            curves.append(np.full(len(ep.frames), np.nan))
+                elif kind == 'pixel_mse':
+                    curves = [_pixel_mse(d, ep) for ep in rollouts]
+                elif kind == 'oracle':
+                    curves = [_oracle(d, ep) for ep in rollouts]
+                else:
+                    curves = [ep.env_rewards for ep in rollouts]
+            except P2RError as err:
+                errors.append(f'{m} {d.name}: {err}')
+                continue
+            per_method[m].append(_metrics(curves, rollouts))
+    return {'task': task_dir.name, 'demos': len(demos), 'rollouts': len(rollouts),
+            'hard': int(sum(r.hard for r in rollouts)), 'successes': int(sum(r.success for r in rollouts)),
+            'load_seconds': t_load, 'seconds': time.monotonic() - t0, 'errors': errors,
+            'methods': {m: _mean_over_demos(v) for m, v in per_method.items()}}
+
+
+def _metrics(curves: list[np.ndarray], rollouts: list[Episode]) -> dict[str, Any]:
+    returns = np.array([episode_return(c) if np.isfinite(c).any() else np.nan for c in curves])
+    success = np.array([r.success for r in rollouts])
+    env_ret = np.array([r.env_return for r in rollouts])
+    hard = np.array([r.hard for r in rollouts])
+
+    def block(sel: np.ndarray) -> dict[str, float]:
+        ok = sel & np.isfinite(returns)
+        steps_m = np.concatenate([curves[i] for i in np.flatnonzero(ok)]) if ok.any() else np.zeros(0)
+        steps_e = np.concatenate([rollouts[i].env_rewards for i in np.flatnonzero(ok)]) if ok.any() else np.zeros(0)
+        return {'ap': average_precision(returns[ok], success[ok]),
+                'spearman_episode': spearman(returns[ok], env_ret[ok]),
+                'spearman_step': spearman(steps_m, steps_e)}
+
+    gap = success_gap([c for c in curves], success)
+    return {'all': block(np.ones(len(rollouts), bool)), 'hard': block(hard),
+            'gap': None if gap is None else gap.tolist(), 'failed': int((~np.isfinite(returns)).sum())}
+
+
+def _mean_over_demos(results: list[dict[str, Any]]) -> dict[str, Any]:
+    if not results:
+        return {}
+    out: dict[str, Any] = {}
+    for subset in ('all', 'hard'):
+        out[subset] = {k: float(np.nanmean([r[subset][k] for r in results]))
+                       if any(np.isfinite(r[subset][k]) for r in results) else float('nan')
+                       for k in results[0][subset]}
+    gaps = [r['gap'] for r in results if r['gap'] is not None]
+    out['gap'] = np.mean(gaps, axis=0).tolist() if gaps else None
+    out['failed'] = int(sum(r['failed'] for r in results))
+    return out
+
+
+def evaluate_tier(dataset: str | Path, *, methods: tuple[str, ...] = DEFAULT_METHODS, workers: int = 2,
+                  tasks: list[str] | None = None, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Evaluate every task folder of a dataset, ``workers`` tasks at a time."""
+    dataset = Path(dataset)
+    dirs = sorted(p for p in dataset.iterdir() if p.is_dir() and (not tasks or p.name in tasks))
+    t0 = time.monotonic()
+    results = []
+    ctx = mp.get_context('spawn')
+    with ctx.Pool(max(1, workers)) as pool:
+        jobs = [pool.apply_async(evaluate_task, (str(d), methods)) for d in dirs]
+        for d, job in zip(dirs, jobs):
+            res = job.get()
+            results.append(res)
+            log(f'{d.name}: {res["rollouts"]} rollouts x {res["demos"]} demos in {res["seconds"]:.0f} s'
+                + (f', {len(res["errors"])} errors' if res['errors'] else ''))
+    index = dataset / 'index.json'
+    generation = json.loads(index.read_text()).get('generation_seconds') if index.is_file() else None
+    return {'dataset': str(dataset), 'tasks': results, 'evaluation_seconds': time.monotonic() - t0,
+            'generation_seconds': generation, 'methods': list(methods)}
+
+
+def summarize(tier: dict[str, Any]) -> dict[str, dict[str, dict[str, float]]]:
+    """Mean over tasks of each method's metrics: ``{method: {subset: {metric: value}}}``."""
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for m in tier['methods']:
+        out[m] = {}
+        for subset in ('all', 'hard'):
+            vals = [t['methods'][m][subset] for t in tier['tasks'] if t['methods'].get(m)]
+            out[m][subset] = {k: float(np.nanmean([v[k] for v in vals])) if vals else float('nan')
+                              for k in ('ap', 'spearman_episode', 'spearman_step')}
+    return out
+
+
+def gap_curves(tier: dict[str, Any]) -> dict[str, np.ndarray]:
+    out = {}
+    for m in tier['methods']:
+        gaps = [t['methods'][m]['gap'] for t in tier['tasks'] if t['methods'].get(m) and t['methods'][m]['gap']]
+        if gaps:
+            out[m] = np.mean(gaps, axis=0)
+    return out
+
+
+__all__ = ['METHODS', 'evaluate_task', 'evaluate_tier', 'gap_curves', 'resample', 'summarize']

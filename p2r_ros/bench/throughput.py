@@ -1,0 +1,58 @@
+"""Offline rescoring throughput against the decode-only floor, measured in one run on the same bags."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+from p2r_ros.config import config_to_dict, scorer_config
+
+
+def decode_only(bags: list[Path]) -> tuple[int, float]:
+    """Read and decode every frame of ``bags`` (colour, depth, mask): ``(frames, seconds)``."""
+    from p2r_ros.io.bag import BagFrameReader
+
+    t0 = time.perf_counter()
+    n = 0
+    for b in bags:
+        with BagFrameReader(b) as r:
+            for _ in r.frames():
+                n += 1
+    return n, time.perf_counter() - t0
+
+
+def rescoring(bags: list[Path], demo_npz: Path, workers: int) -> tuple[int, float]:
+    """Score every bag against the demo with ``workers`` processes: ``(frames, seconds)``."""
+    from p2r_ros.cli.rescore import run_local
+    from p2r_ros.io.bag import BagTopics
+
+    jobs = [{'demo': str(demo_npz), 'config': config_to_dict(scorer_config()), 'topics': BagTopics().__dict__,
+             'tolerance_s': 0.02, 'write_bags': None, 'episode': b.name, 'path': str(b)} for b in bags]
+    t0 = time.perf_counter()
+    n = sum(r.get('frames', 0) for r in run_local(jobs, workers))
+    return n, time.perf_counter() - t0
+
+
+def run(data: Path, out_dir: Path, *, max_bags: int = 24, repeats: int = 2) -> dict[str, Any]:
+    """Floor, 1 worker and 2 workers on up to ``max_bags`` rollouts of one task of ``data``."""
+    from p2r_ros.core.demo import save_demo
+    from p2r_ros.io.demo_source import load_demo
+
+    task = sorted(p for p in data.iterdir() if p.is_dir())[0]
+    bags = sorted(task.glob('rollout_*'))[:max_bags]
+    out_dir.mkdir(parents=True, exist_ok=True)
+    demo_npz = save_demo(load_demo(task / 'demo_00', scorer_config()), out_dir / 'throughput_demo.npz')
+    best: dict[str, float] = {}
+    frames = 0
+    for _ in range(repeats):  # best of the repeats: the machine is shared and noisy
+        for name, fn in (('decode_only', lambda: decode_only(bags)),
+                         ('rescore_1_worker', lambda: rescoring(bags, demo_npz, 1)),
+                         ('rescore_2_workers', lambda: rescoring(bags, demo_npz, 2))):
+            n, s = fn()
+            frames = n
+            best[name] = max(best.get(name, 0.0), n / s)
+    return {'task': task.name, 'bags': len(bags), 'frames': frames, 'fps': best,
+            'ratio_1_worker_to_floor': best['rescore_1_worker'] / best['decode_only'],
+            'scaling_2_workers': best['rescore_2_workers'] / best['rescore_1_worker'],
+            'image_size': None}

@@ -1,0 +1,29 @@
+"""The quality benchmark's plumbing on bags/: success ranks above failure per task (not the figures)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import BAGS, TASKS
+
+from p2r_ros.bench.metrics import average_precision, spearman, success_gap
+from p2r_ros.bench.quality import evaluate_task
+
+
+@pytest.mark.parametrize('task', TASKS)
+def test_success_ranks_above_failure(task):
+    res = evaluate_task(str(BAGS / task), ('p2r', 'oracle', 'env', 'pixel_mse'))
+    assert res['rollouts'] == 4 and res['successes'] == 2 and not res['errors']
+    assert res['methods']['p2r']['all']['ap'] == pytest.approx(1.0)
+    assert res['methods']['env']['all']['spearman_episode'] == pytest.approx(1.0)
+    assert len(res['methods']['p2r']['gap']) == 50
+
+
+def test_metrics():
+    assert average_precision(np.array([3, 2, 1, 0]), np.array([1, 1, 0, 0])) == pytest.approx(1.0)
+    assert average_precision(np.array([0, 1, 2, 3]), np.array([1, 1, 0, 0])) == pytest.approx((1 / 3 + 2 / 4) / 2)
+    assert average_precision(np.array([1, 1, 1]), np.array([1, 0, 0])) == pytest.approx(1 / 3)
+    assert np.isnan(average_precision(np.array([1, 2]), np.array([1, 1])))
+    assert spearman(np.arange(5), np.arange(5) ** 2) == pytest.approx(1.0)
+    gap = success_gap([np.ones(10), np.zeros(7)], np.array([True, False]))
+    assert gap.shape == (50,) and np.all(gap > 0)
