@@ -16,7 +16,7 @@ setup(
     install_requires=['setuptools'],
     extras_require={
         'ray': ['ray'],
-        'learned': ['torch==2.13.0', 'timm'],
+        'learned': ['torch==2.13.0', 'transformers==5.27.1'],
     },
     zip_safe=True,
     maintainer='p2r_ros maintainers',
