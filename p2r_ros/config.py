@@ -78,7 +78,8 @@ class ParamSpec:
 
 
 SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
-    ParamSpec('grid_size', 20, 'Seeds an N x N grid of points on the first demo frame.', low=2, high=100),
+    ParamSpec('grid_size', 32, 'Seeds an N x N grid of points on the first demo frame (the paper uses 20; 32 '
+              'measured better at 128x128, docs/benchmarks.md).', low=2, high=100),
     ParamSpec('tracker', 'lk', 'Point tracker backend.', choices=TRACKERS),
     ParamSpec('matcher', 'ncc', 'Demo-to-rollout correspondence backend.', choices=MATCHERS),
     ParamSpec('alignment', 'auto', 'Rollout-to-demo alignment: auto picks similarity3d for 3-D points '
@@ -87,8 +88,10 @@ SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
               'ablation variant.', choices=REWARDS),
     ParamSpec('point_dims', 'auto', 'Point dimension: auto uses 3-D when both demo and rollout have '
               'depth and intrinsics, else 2-D.', choices=POINT_DIMS),
-    ParamSpec('use_agent_mask', True, 'Use agent masks (from the demo and the agent_mask topic) to drop '
-              'and occlude robot points; without masks the motion-onset heuristic is used.'),
+    ParamSpec('use_agent_mask', True, 'Drop demo points that lie on the agent mask in the first frame (the '
+              'motion-onset heuristic applies with or without masks).'),
+    ParamSpec('agent_occlusion', False, 'The LK tracker hides points on or near the agent mask and moves them '
+              'with their neighbours (measured worse on the benchmark, so off by default).'),
     ParamSpec('agent_mask_dilate_px', 2, 'Grows the agent mask by this many pixels.', low=0, high=50,
               unit='px'),
     ParamSpec('min_motion_px', 2.0, 'A demo track whose largest displacement from its start is below '

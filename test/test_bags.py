@@ -65,9 +65,9 @@ def test_bag_replays_with_rosbags_and_mcap(bag):
     assert counts_a['/sim/reward'] == counts_a['/sim/success'] == summary['max_steps']
     for topic, s in stamps.items():
         assert np.all(np.diff(s) > 0), f'{topic} stamps are not increasing'
-    for d in depth_m:  # metric: the scene lies between 0.3 m and 6 m of the camera
+    for d in depth_m:  # metric: the scene lies between 0.3 m and 6 m of the camera (sky: no return)
         valid = d[np.isfinite(d)]
-        assert valid.size > 0.9 * d.size and 0.3 < valid.min() and valid.max() < 6.0
+        assert valid.size > 0.5 * d.size and 0.3 < valid.min() and valid.max() < 6.0
 
 
 @pytest.mark.parametrize('bag', ALL_BAGS, ids=lambda p: f'{p.parent.name}/{p.name}')

@@ -14,6 +14,9 @@ from p2r_ros.core.reward import REWARD_CLASSES, episode_return, make_reward
 from p2r_ros.core.track import make_tracker, track_sequence
 
 START, END = (30.0, 40.0), (80.0, 50.0)
+# The synthetic object is 28 px wide; the paper's 20 x 20 grid suits it (the default, 32, is tuned
+# for 128 px Meta-World frames; see docs/benchmarks.md).
+GRID = 20
 SIZE = OBJECT.shape[0]
 
 
@@ -42,7 +45,7 @@ def test_tracked_points_stay_within_one_pixel(demo_frames):
 
 def test_demo_keeps_object_points_and_drops_agent_and_stationary(demo_frames):
     frames, truth = demo_frames
-    demo = prepare_demo(frames, scorer_config())
+    demo = prepare_demo(frames, scorer_config(grid_size=GRID))
     counts = demo.metadata['counts']
     assert counts['dropped_agent'] > 0 and counts['dropped_stationary'] > 0
     first = demo.tracks_2d[0]
@@ -88,7 +91,7 @@ def test_translation2d_is_robust_to_outliers():
 @pytest.mark.parametrize('dims', ['3d', '2d'])
 def test_reward_rises_as_object_approaches_goal(demo_frames, dims):
     frames, _ = demo_frames
-    cfg = scorer_config(point_dims=dims)
+    cfg = scorer_config(point_dims=dims, grid_size=GRID)
     scorer = EpisodeScorer(prepare_demo(frames, cfg), cfg)
     rollout, _ = episode((20.0, 45.0), (70.0, 55.0), n=20)
     record = scorer.score(rollout)
@@ -102,7 +105,7 @@ def test_reward_rises_as_object_approaches_goal(demo_frames, dims):
 @pytest.mark.parametrize('dims', ['3d', '2d'])
 def test_goal_beats_halfway_beats_wrong_way(demo_frames, dims):
     frames, _ = demo_frames
-    cfg = scorer_config(point_dims=dims)
+    cfg = scorer_config(point_dims=dims, grid_size=GRID)
     scorer = EpisodeScorer(prepare_demo(frames, cfg), cfg)
     full = scorer.score(episode((20.0, 45.0), (70.0, 55.0), n=20)[0]).episode_return
     half = scorer.score(episode((20.0, 45.0), (70.0, 55.0), n=20, stop_fraction=0.5)[0]).episode_return
@@ -112,7 +115,7 @@ def test_goal_beats_halfway_beats_wrong_way(demo_frames, dims):
 
 def test_episode_return_is_mean_of_rewards(demo_frames):
     frames, _ = demo_frames
-    cfg = scorer_config()
+    cfg = scorer_config(grid_size=GRID)
     scorer = EpisodeScorer(prepare_demo(frames, cfg), cfg)
     rollout, _ = episode((20.0, 45.0), (70.0, 55.0), n=12)
     first = scorer.start(rollout[0])
@@ -126,7 +129,7 @@ def test_episode_return_is_mean_of_rewards(demo_frames):
 @pytest.mark.parametrize('name', sorted(REWARD_CLASSES))
 def test_every_reward_variant_is_incremental_and_prefers_the_goal(demo_frames, name):
     frames, _ = demo_frames
-    cfg = scorer_config(reward=name)
+    cfg = scorer_config(reward=name, grid_size=GRID)
     scorer = EpisodeScorer(prepare_demo(frames, cfg), cfg)
     full = scorer.score(episode((20.0, 45.0), (70.0, 55.0), n=20)[0])
     wrong = scorer.score(episode((20.0, 45.0), (2.0, 40.0), n=20)[0])
@@ -170,7 +173,7 @@ def test_memory_is_bounded(demo_frames):
 
 def test_depth_holes_do_not_break_3d(demo_frames):
     frames, _ = demo_frames
-    cfg = scorer_config(point_dims='3d')
+    cfg = scorer_config(point_dims='3d', grid_size=GRID)
     scorer = EpisodeScorer(prepare_demo(frames, cfg), cfg)
     rollout, _ = episode((20.0, 45.0), (70.0, 55.0), n=20)
     rng = np.random.default_rng(0)
@@ -186,7 +189,7 @@ def test_depth_holes_do_not_break_3d(demo_frames):
 
 def test_frame_without_agent_mask_uses_heuristic(demo_frames):
     frames, _ = episode(START, END, n=20, agent_mask=False)
-    demo = prepare_demo(frames, scorer_config())
+    demo = prepare_demo(frames, scorer_config(grid_size=GRID))
     assert demo.metadata['counts']['agent_from_masks'] == 0
     on_object = _inside(demo.tracks_2d[0], START, -1.0)
     assert on_object.mean() >= 0.7

@@ -24,7 +24,7 @@ def test_prepare_from_bag(tmp_path, capsys):
     assert report['points'] > 0 and report['dims'] == 3
     demo = load_demo_npz(out)
     assert demo.metadata['source']['sha256'] == source_hash(bag)
-    assert demo.metadata['params']['grid_size'] == 20
+    assert demo.metadata['params']['grid_size'] == scorer_config().grid_size
     preview = out.with_suffix('.png')
     assert preview.stat().st_size > 1000
     # The prepared demo scores exactly like preparing it on the fly.

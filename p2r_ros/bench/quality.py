@@ -106,8 +106,9 @@ def evaluate_task(task_dir: str, methods: tuple[str, ...] = DEFAULT_METHODS,
     """Score every rollout of one task against each of its demos with each method."""
     task_dir = Path(task_dir)
     t0 = time.monotonic()
-    demos = [load_episode(p) for p in sorted(task_dir.glob('demo_*'))[:max_demos]]
-    rollouts = [load_episode(p) for p in sorted(task_dir.glob('rollout_*'))]
+    complete = lambda pattern: sorted(p for p in task_dir.glob(pattern) if (p / 'metadata.yaml').is_file())  # noqa: E731
+    demos = [load_episode(p) for p in complete('demo_*')[:max_demos]]
+    rollouts = [load_episode(p) for p in complete('rollout_*')]
     t_load = time.monotonic() - t0
     per_method: dict[str, list[dict[str, Any]]] = {m: [] for m in methods}
     errors: list[str] = []

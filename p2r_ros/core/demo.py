@@ -60,7 +60,7 @@ def unchanged_at_seeds(frames: Sequence[Frame], seeds: np.ndarray, *, patch: int
     shows its patch at its seed position at the end, even when the tracker drifted off it
     (dragged by the agent passing over, or by a moving edge next to it). Each seed is judged on
     the latest frame of the second half in which the agent does not cover its patch (when masks
-    are known); a seed covered in all of them cannot be verified and counts as unchanged.
+    are known); a seed covered in all of them cannot be judged and is left to its track.
     """
     g0 = to_gray(frames[0].rgb).astype(np.float32)
     n = len(seeds)
@@ -80,7 +80,7 @@ def unchanged_at_seeds(frames: Sequence[Frame], seeds: np.ndarray, *, patch: int
         undecided &= ~usable
         if not use_masks or f.agent_mask is None:
             break
-    return result | undecided
+    return result
 
 
 def select_task_points(
@@ -105,15 +105,17 @@ def select_task_points(
     have_masks = config.use_agent_mask and all(m is not None for m in masks)
     disp = np.linalg.norm(tracks - tracks[0:1], axis=2)  # (H, N)
     max_disp = disp.max(axis=0)
+    # The agent moves first and objects move once it reaches them: a track already moving early
+    # in the demo is taken for the agent (motion onset). With masks, points on the agent in the
+    # first frame go too. (Measured on the benchmark: the two together beat either alone, and
+    # later mask tests, such as "on the agent at the end", drop the very object points the
+    # gripper holds; see docs/benchmarks.md.)
+    onset = max(1, int(round(config.agent_heuristic_fraction * (H - 1))))
+    agent = disp[: onset + 1].max(axis=0) > max(config.min_motion_px, 1.0)
     if have_masks:
         reach = config.agent_mask_dilate_px + config.lk_window_px // 2
-        on_agent = np.stack([mask_at(dilate_mask(m, config.agent_mask_dilate_px), tracks[t])
-                             for t, m in enumerate(masks)])
+        agent |= mask_at(dilate_mask(masks[0], config.agent_mask_dilate_px), tracks[0])
         near_agent = np.stack([mask_at(dilate_mask(m, reach), tracks[t]) for t, m in enumerate(masks)])
-        agent = on_agent[0] | on_agent[-1] | (on_agent.mean(axis=0) > 0.5)
-    else:
-        onset = max(1, int(round(config.agent_heuristic_fraction * (H - 1))))
-        agent = disp[: onset + 1].max(axis=0) > max(config.min_motion_px, 1.0)
     # The goal is the last frame: a point not seen near it is unreliable; so is one the tracker lost
     # for a while with no agent to explain it (occluded by the moving object, then re-found elsewhere).
     lost = (visible.mean(axis=0) < 0.5) | ~visible[-max(1, H // 5):].any(axis=0)

@@ -123,6 +123,8 @@ class LucasKanadeTracker:
 
     name = 'lk'
     latency_frames = 0
+    #: A point whose LK window is more than this share agent is hidden (it would be dragged).
+    max_agent_share = 0.25
 
     def __init__(
         self,
@@ -141,7 +143,6 @@ class LucasKanadeTracker:
         self.use_agent_mask = use_agent_mask
         self.criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
         self.appearance_patch = 9
-        self.max_agent_share = 0.25
         self.appearance_threshold = float(appearance_threshold)
         self._prev_gray: np.ndarray | None = None
         self._points: np.ndarray | None = None
@@ -239,7 +240,7 @@ def _make_lk(config: Any) -> PointTracker:
     return LucasKanadeTracker(
         window_px=config.lk_window_px, levels=config.lk_levels,
         fb_threshold_px=config.lk_fb_threshold_px,
-        agent_mask_dilate_px=config.agent_mask_dilate_px, use_agent_mask=config.use_agent_mask)
+        agent_mask_dilate_px=config.agent_mask_dilate_px, use_agent_mask=config.agent_occlusion)
 
 
 def _make_cotracker(config: Any) -> PointTracker:

@@ -154,7 +154,8 @@ def image_fields(arr: np.ndarray, encoding: str) -> dict[str, Any]:
             data = np.ascontiguousarray(arr)
         else:
             mm = np.nan_to_num(np.asarray(arr, np.float64) * 1000.0, nan=0.0, posinf=0.0, neginf=0.0)
-            data = np.clip(np.rint(mm), 0, 65535).astype('<u2')
+            mm[(mm < 0) | (mm > 65535)] = 0.0  # out of range: "no return", as depth cameras report it
+            data = np.rint(mm).astype('<u2')
         step = data.shape[1] * 2
     elif encoding == '32FC1':
         data = np.ascontiguousarray(arr, dtype='<f4')

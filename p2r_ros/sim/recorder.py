@@ -219,7 +219,8 @@ class Camera:
         is_geom = (types == int(self.mujoco.mjtObj.mjOBJ_GEOM)) & (ids >= 0)
         mask = np.zeros(ids.shape, bool)
         mask[is_geom] = self.agent_geoms[ids[is_geom]]
-        depth[~np.isfinite(depth) | (depth <= 0)] = np.nan
+        far = float(self.model.vis.map.zfar * self.model.stat.extent)
+        depth[~np.isfinite(depth) | (depth <= 0) | (depth >= 0.999 * far)] = np.nan  # no surface: no return
         return self._orient(rgb), self._orient(depth), self._orient(mask)
 
     def to_camera_frame(self, data: Any, world: np.ndarray) -> np.ndarray:

@@ -6,7 +6,7 @@ rosbag2_bagfile_information:
       "seed": 30000, "camera": "corner3", "width": 128, "height": 128, "stride": 3,
       "max_steps": 150, "depth_encoding": "16UC1", "appearance": {}, "role": "demo",
       "success": true, "ever_success": true, "env_return": 3.2026070103658695, "frames":
-      51, "sim_version": "1", "hard": false, "fovy": 30.0, "aim_at_object": true}'
+      51, "sim_version": "1", "hard": false, "fovy": null, "aim_at_object": true}'
   duration:
     nanoseconds: 1875000000
   files:

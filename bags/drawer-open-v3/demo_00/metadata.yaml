@@ -6,7 +6,7 @@ rosbag2_bagfile_information:
       "camera": "corner3", "width": 128, "height": 128, "stride": 3, "max_steps":
       150, "depth_encoding": "16UC1", "appearance": {}, "role": "demo", "success":
       true, "ever_success": true, "env_return": 6.064491431324063, "frames": 51, "sim_version":
-      "1", "hard": false, "fovy": 30.0, "aim_at_object": true}'
+      "1", "hard": false, "fovy": null, "aim_at_object": true}'
   duration:
     nanoseconds: 1875000000
   files:

@@ -6,7 +6,7 @@ rosbag2_bagfile_information:
       10103, "camera": "corner3", "width": 128, "height": 128, "stride": 3, "max_steps":
       150, "depth_encoding": "16UC1", "appearance": {}, "role": "rollout", "success":
       false, "ever_success": false, "env_return": 4.894836574279975, "frames": 51,
-      "sim_version": "1", "hard": true, "fovy": 30.0, "aim_at_object": true}'
+      "sim_version": "1", "hard": true, "fovy": null, "aim_at_object": true}'
   duration:
     nanoseconds: 1875000000
   files:
