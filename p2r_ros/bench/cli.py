@@ -47,6 +47,12 @@ def main(argv: list[str] | None = None) -> int:
     lat.add_argument('--cache', default='.cache/bench/latency')
     lat.add_argument('--seconds', type=float, default=4.0, help='publishing time per rate')
     lat.add_argument('--json', default=None)
+    bk = sub.add_parser('backends', help='CPU speed of each tracker and matcher')
+    bk.add_argument('--bag', default='bags/drawer-open-v3/rollout_000')
+    rp = sub.add_parser('report', help='write docs/benchmarks.md from quality results saved with --json')
+    rp.add_argument('json', nargs='+', help='files written by `p2r-bench quality --json`')
+    rp.add_argument('--out', default='docs/benchmarks.md')
+    rp.add_argument('--command', default='', help='the commands to print in the report')
     th = sub.add_parser('throughput', help='offline rescoring fps vs the decode-only floor')
     th.add_argument('--data', default='.cache/bench/tierA')
     th.add_argument('--max-bags', type=int, default=24)
@@ -89,6 +95,20 @@ def main(argv: list[str] | None = None) -> int:
             cmd = 'p2r-bench quality --data {} --tiers {} --generate --report {}'.format(
                 args.data, ' '.join(args.tiers), args.report)
             print(f'report: {write_report(tiers, Path(args.report), cmd)}')
+        return 0
+    if args.cmd == 'backends':
+        from p2r_ros.bench.backends import run as run_bk
+
+        print(json.dumps(run_bk(Path(args.bag)), indent=1))
+        return 0
+    if args.cmd == 'report':
+        from p2r_ros.bench.report import write_report
+
+        tiers = {}
+        for path in args.json:
+            tiers.update(json.loads(Path(path).read_text()))
+        tiers = {k: tiers[k] for k in sorted(tiers)}
+        print(f'report: {write_report(tiers, Path(args.out), args.command)}')
         return 0
     if args.cmd == 'latency':
         from p2r_ros.bench.latency import run

@@ -216,12 +216,16 @@ def sample_image(img: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def _patches(gray: np.ndarray, points: np.ndarray, size: int) -> np.ndarray:
-    """``(n, size, size) float32`` sub-pixel patches of ``gray`` centred on ``points``."""
-    img = gray.astype(np.float32)
-    out = np.empty((len(points), size, size), np.float32)
-    for i, (u, v) in enumerate(np.asarray(points, np.float32)):
-        out[i] = cv2.getRectSubPix(img, (size, size), (float(u), float(v)))
-    return out
+    """``(n, size, size) float32`` bilinear patches of ``gray`` centred on ``points`` (one remap call)."""
+    n = len(points)
+    if n == 0:
+        return np.zeros((0, size, size), np.float32)
+    offs = np.arange(size, dtype=np.float32) - (size - 1) / 2
+    pts = np.asarray(points, np.float32)
+    map_x = (pts[:, 0, None, None] + offs[None, None, :]).repeat(size, axis=1).reshape(n * size, size)
+    map_y = (pts[:, 1, None, None] + offs[None, :, None]).repeat(size, axis=2).reshape(n * size, size)
+    out = cv2.remap(gray.astype(np.float32), map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(n, size, size)
 
 
 def _patch_ncc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
