@@ -22,7 +22,8 @@ from typing import Any, Callable, Protocol
 import cv2
 import numpy as np
 
-from p2r_ros.errors import BackendError, InputError
+from p2r_ros.core.registry import make_backend
+from p2r_ros.errors import InputError
 
 
 @dataclass
@@ -190,6 +191,13 @@ class SiftMatcher:
             return MatchResult(pts.copy(), conf)
         src = np.array([xd[m.queryIdx] for m in good], np.float32)
         dst = np.array([xr[m.trainIdx] for m in good], np.float32)
+        out, conf = self.carry_points(pts, src, dst)
+        return MatchResult(out, conf)
+
+    def carry_points(self, pts: np.ndarray, src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Move each point by a similarity fitted (RANSAC) to the keypoint matches ``src -> dst`` nearest
+        to it, or by the global fit where the local one is poor. Returns points and confidences."""
+        conf = np.zeros(len(pts), np.float32)
         global_m, ginl = cv2.estimateAffinePartial2D(src, dst, method=cv2.RANSAC, ransacReprojThreshold=3.0)
         out = pts.copy()
         for i, p in enumerate(pts):
@@ -209,7 +217,7 @@ class SiftMatcher:
                 continue
             out[i] = m[:, :2] @ p + m[:, 2]
             conf[i] = inl_ratio
-        return MatchResult(out.astype(np.float32), conf)
+        return out.astype(np.float32), conf
 
 
 def _check_inputs(demo_rgb: np.ndarray, demo_points: np.ndarray, rollout_rgb: np.ndarray) -> np.ndarray:
@@ -258,9 +266,4 @@ MATCHER_FACTORIES: dict[str, Callable[[Any], PointMatcher]] = {
 
 def make_matcher(config: Any) -> PointMatcher:
     """A matcher named by ``config.matcher`` (see :data:`MATCHER_FACTORIES`)."""
-    try:
-        factory = MATCHER_FACTORIES[config.matcher]
-    except KeyError:
-        msg = f'unknown matcher {config.matcher!r}; choose one of {", ".join(MATCHER_FACTORIES)}'
-        raise BackendError(msg) from None
-    return factory(config)
+    return make_backend(MATCHER_FACTORIES, config.matcher, 'matcher', config)

@@ -15,7 +15,8 @@ import cv2
 import numpy as np
 
 from p2r_ros.core.types import Frame
-from p2r_ros.errors import BackendError, InputError
+from p2r_ros.core.registry import make_backend
+from p2r_ros.errors import InputError
 
 
 @dataclass
@@ -261,12 +262,7 @@ TRACKER_FACTORIES: dict[str, Callable[[Any], PointTracker]] = {
 
 def make_tracker(config: Any) -> PointTracker:
     """A new tracker named by ``config.tracker`` (see :data:`TRACKER_FACTORIES`)."""
-    try:
-        factory = TRACKER_FACTORIES[config.tracker]
-    except KeyError:
-        msg = f'unknown tracker {config.tracker!r}; choose one of {", ".join(TRACKER_FACTORIES)}'
-        raise BackendError(msg) from None
-    return factory(config)
+    return make_backend(TRACKER_FACTORIES, config.tracker, 'tracker', config)
 
 
 def track_sequence(
