@@ -40,6 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     q.add_argument('--demos', type=int, default=3)
     q.add_argument('--methods', nargs='+', default=None)
     q.add_argument('--workers', type=int, default=2)
+    q.add_argument('--tasks', nargs='+', default=None, help='only these task folders')
     q.add_argument('--report', default=None, help='write the Markdown report here')
     q.add_argument('--json', default=None, help='write raw results here')
     q.add_argument('--quick', action='store_true', help='treat --data as one dataset; P2R only; print AP per task')
@@ -76,13 +77,13 @@ def main(argv: list[str] | None = None) -> int:
         tiers = {}
         for key in args.tiers:
             d = data / f'tier{key}'
-            if not (d / 'index.json').is_file():
+            if not d.is_dir():
                 if not args.generate:
                     print(f'p2r-bench: {d} is missing; run with --generate to record it', file=sys.stderr)
                     return 2
                 _generate(data, key, args.episodes, args.demos)
             print(f'tier {key}: evaluating {d}', flush=True)
-            tiers[key] = evaluate_tier(d, methods=methods, workers=args.workers)
+            tiers[key] = evaluate_tier(d, methods=methods, workers=args.workers, tasks=args.tasks)
             s = summarize(tiers[key])
             for m in methods:
                 a = s[m]['all']
