@@ -139,7 +139,6 @@ def fit_translation2d(src: np.ndarray, dst: np.ndarray, *, threshold: float) -> 
     The median displacement, then the mean displacement over the points within ``threshold``
     pixels of it.
     """
-    n = len(src)
     ok = np.isfinite(src).all(axis=1) & np.isfinite(dst).all(axis=1)
     if not ok.any():
         msg = 'no finite matched points to align; check the demo and the rollout first frame'
