@@ -52,15 +52,15 @@ def gap_plot(tiers: dict[str, dict[str, Any]], path: Path, methods: tuple[str, .
     fig, axes = plt.subplots(1, len(tiers), figsize=(5 * len(tiers), 3.8), squeeze=False)
     for ax, (key, tier) in zip(axes[0], tiers.items()):
         curves = gap_curves(tier)
-        for m in methods:
+        for k, m in enumerate(methods):
             if m in curves:
-                ax.plot(np.linspace(0, 1, len(curves[m])), curves[m], label=m,
+                ax.plot(np.linspace(0, 1, len(curves[m])), curves[m], label=m, color=f'C{k}',
                         lw=2.2 if m == 'p2r' else 1.2, ls='--' if m in ('oracle', 'env') else '-')
+        ax.legend(fontsize=7, loc='upper left')
         ax.axhline(0, color='k', lw=0.5)
         ax.set_title(TIER_NAMES.get(key, key))
         ax.set_xlabel('normalized time')
     axes[0][0].set_ylabel('success - failure reward (in reward std)')
-    axes[0][-1].legend(fontsize=7, loc='upper left')
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
@@ -77,15 +77,14 @@ def write_report(tiers: dict[str, dict[str, Any]], out: Path, command: str) -> P
     for key, tier in tiers.items():
         n_tasks = len(tier['tasks'])
         gen = tier.get('generation_seconds')
+        timing = (f'Generation {gen / 60:.1f} min, evaluation ' if gen else 'Generation time not recorded; evaluation ')
         lines += [f'## {TIER_NAMES.get(key, key)}', '',
                   f'Dataset `{tier["dataset"]}`: {n_tasks} tasks, '
                   f'{sum(t["rollouts"] for t in tier["tasks"])} rollouts '
                   f'({sum(t["successes"] for t in tier["tasks"])} successes, '
                   f'{sum(t["hard"] for t in tier["tasks"])} hard near-misses), '
                   f'{tier["tasks"][0]["demos"] if tier["tasks"] else 0} demos per task. '
-                  f'Generation {gen / 60:.1f} min, evaluation {tier["evaluation_seconds"] / 60:.1f} min '
-                  '(2 worker processes, this 2-core machine).' if gen else
-                  f'Evaluation {tier["evaluation_seconds"] / 60:.1f} min.', '',
+                  + timing + f'{tier["evaluation_seconds"] / 60:.1f} min (2 worker processes, this 2-core machine).', '',
                   'Mean over tasks, each the mean over the demos:', '']
         lines += method_table(tier)
         lines += ['', f'Per task ({key}):', '']
@@ -107,6 +106,7 @@ def write_report(tiers: dict[str, dict[str, Any]], out: Path, command: str) -> P
         s = summarize(tiers['A'])
         lines.append(f'| ours, tier A (AP) | {_f(s["p2r"]["all"]["ap"])} | {_f(s["hudor_plus"]["all"]["ap"])} | - | - '
                      f'| - | - | {_f(s["pixel_mse"]["all"]["ap"])} | {_f(s["oracle"]["all"]["ap"])} |')
+    lines += ['', 'Findings, the choices they drove, and the targets: [benchmark_findings.md](benchmark_findings.md).']
     lines += ['', 'What differs in the protocol: the paper scores RL replay-buffer episodes of six Meta-World tasks '
               '(Hammer, DrawerClose, DrawerOpen, BinPicking, ButtonPress, DoorOpen) with CoTracker2 and DINOv2; '
               'we score scripted-policy episodes of mixed quality (a third are hard near-misses: offset targets, '
