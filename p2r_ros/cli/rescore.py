@@ -44,7 +44,7 @@ def score_episode(job: dict[str, Any]) -> dict[str, Any]:
     """Score one bag (runs in a worker process or a Ray task). Never raises for bad input."""
     from p2r_ros.core.demo import load_demo_npz
     from p2r_ros.core.episode import EpisodeScorer
-    from p2r_ros.io.bag import BagFrameReader, BagTopics, read_scalars, write_reward_bag
+    from p2r_ros.io.bag import BagFrameReader, BagTopics, read_scalar_topics, write_reward_bag
 
     t0 = time.monotonic()
     out: dict[str, Any] = {'episode': job['episode'], 'path': job['path'], 'problems': []}
@@ -74,8 +74,8 @@ def score_episode(job: dict[str, Any]) -> dict[str, Any]:
         record = scorer.end()
         out.update(frames=len(rewards), rewards=rewards, stamps=stamps, episode_return=record.episode_return,
                    dims=record.dims, points=record.num_points, first_rgb=first_rgb)
-        sim_r = read_scalars(job['path'], '/sim/reward')
-        sim_s = read_scalars(job['path'], '/sim/success')
+        sim = read_scalar_topics(job['path'], ['/sim/reward', '/sim/success'])
+        sim_r, sim_s = sim['/sim/reward'], sim['/sim/success']
         if sim_r:
             out['sim_return'] = float(np.mean([v for _, v in sim_r]))
         if sim_s:

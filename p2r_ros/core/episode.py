@@ -20,7 +20,7 @@ from p2r_ros.core.match import PointMatcher, make_matcher
 from p2r_ros.core.reward import episode_return, make_reward
 from p2r_ros.core.track import PointTracker, make_tracker
 from p2r_ros.core.types import DemoTracks, EpisodeRecord, Frame
-from p2r_ros.errors import ConfigError, EpisodeStateError, InputError
+from p2r_ros.errors import EpisodeStateError, InputError
 
 
 @dataclass
@@ -228,9 +228,3 @@ class EpisodeScorer:
             raise
         return self.end()
 
-
-def check_config_against_demo(demo: DemoTracks, config: Any) -> None:
-    """Refuse a config that cannot work with ``demo`` (3-D forced on a 2-D demo)."""
-    if config.point_dims == '3d' and not demo.has_3d:
-        msg = 'point_dims is 3d but the demo was prepared without depth; prepare it from an RGB-D source'
-        raise ConfigError(msg)
