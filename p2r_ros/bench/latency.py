@@ -2,8 +2,8 @@
 
 The bench process publishes colour (rgb8), depth (32FC1) and camera_info stamped with the wall
 clock, and receives the rewards. Two subjects run as their own processes, one after the other:
-``reward_node`` (in an episode) and a bare subscriber that publishes a Float32 for every colour
-image it gets (the floor of an rclpy node on this machine). Latency is receipt of the i-th reward
+``reward_node`` (in an episode) and a bare subscriber that publishes a Float32 once it has the
+colour and the depth image of a stamp (the floor of an rclpy node that pairs RGB-D on this machine). Latency is receipt of the i-th reward
 minus the stamp of the i-th image; a rate is sustained when every frame got its reward.
 """
 
@@ -22,7 +22,7 @@ RATES = (30, 60, 90, 120, 160, 200)
 
 
 def echo_main() -> None:
-    """The baseline: a bare rclpy subscriber to the same images, one Float32 out per colour image."""
+    """The baseline: a bare rclpy subscriber to the same images, one Float32 out per colour+depth pair."""
     import rclpy
     from rclpy.executors import ExternalShutdownException
     from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
@@ -32,8 +32,18 @@ def echo_main() -> None:
     rclpy.init()
     node = rclpy.create_node('p2r_echo')
     pub = node.create_publisher(Float32, '/p2r_echo/reward', QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
-    node.create_subscription(Image, 'color/image_raw', lambda m: pub.publish(Float32(data=0.0)), qos_profile_sensor_data)
-    node.create_subscription(Image, 'depth/image_raw', lambda m: None, qos_profile_sensor_data)
+    colour_stamps: set = set()
+
+    def stamp(m) -> tuple:
+        return (m.header.stamp.sec, m.header.stamp.nanosec)
+
+    def on_depth(m) -> None:  # answer once colour and depth of one stamp are both in, as the node must
+        if stamp(m) in colour_stamps:
+            colour_stamps.discard(stamp(m))
+            pub.publish(Float32(data=0.0))
+
+    node.create_subscription(Image, 'color/image_raw', lambda m: colour_stamps.add(stamp(m)), qos_profile_sensor_data)
+    node.create_subscription(Image, 'depth/image_raw', on_depth, qos_profile_sensor_data)
     try:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -114,9 +124,13 @@ class Bench:
         self.pub_depth.publish(depth)
         return ns
 
-    def run(self, rate: float, n: int) -> tuple[list[int], list[int]]:
+    def clear(self) -> None:
         with self.lock:
             self.received.clear()
+
+    def run(self, rate: float, n: int, *, clear: bool = True) -> tuple[list[int], list[int]]:
+        if clear:
+            self.clear()
         stamps = []
         t0 = time.perf_counter()
         for i in range(n):
@@ -176,6 +190,7 @@ def measure(subject: str, bench: Bench, demo_npz: Path, rates: tuple[int, ...], 
         for rate in rates:
             n = int(rate * seconds)
             if subject == 'node':
+                bench.clear()  # the start frame's reward is the first one received
                 deadline = time.monotonic() + 20
                 while True:
                     bench.publish(0)
@@ -184,10 +199,10 @@ def measure(subject: str, bench: Bench, demo_npz: Path, rates: tuple[int, ...], 
                     if r.success or time.monotonic() > deadline:
                         break
                 starts.append(float(r.message.split(' in ')[-1].split(' ms')[0]) if r.success else float('nan'))
-            stamps, got = bench.run(rate, n)
+            stamps, got = bench.run(rate, n, clear=subject != 'node')
             if subject == 'node':
                 bench.call('/p2r_reward/end_episode')
-                got = got[1:]  # the start frame's reward
+                got = got[1:]  # drop the start frame's reward
             out['rates'][rate] = {'published': n, 'received': len(got), **_latency(stamps, got)}
         sustained = [r for r, v in out['rates'].items() if v['received'] >= v['published']]
         out['max_sustained_hz'] = max(sustained) if sustained else 0
