@@ -63,15 +63,14 @@ class CoTrackerOnline:
 
     name = 'cotracker'
 
-    def __init__(self, predictor: Any, *, max_frames: int = 5000) -> None:
+    def __init__(self, predictor: Any) -> None:
         import torch
 
         self.torch = torch
         self.predictor = predictor
         self.step_len = int(getattr(predictor, 'step', 8))
         self.latency_frames = self.step_len
-        self.device = next(iter(getattr(predictor, 'parameters', lambda: iter([torch.zeros(0)]))()), torch.zeros(0)).device
-        self.max_frames = max_frames
+        self.device = next(predictor.parameters(), torch.zeros(0)).device
         self._frames: list[np.ndarray] = []
         self._queries: Any = None
         self._first = True
@@ -82,8 +81,7 @@ class CoTrackerOnline:
 
     @classmethod
     def from_config(cls, config: Any) -> CoTrackerOnline:
-        return cls(load_predictor(config.cotracker_repo, config.cotracker_checkpoint, config.device),
-                   max_frames=config.max_episode_frames)
+        return cls(load_predictor(config.cotracker_repo, config.cotracker_checkpoint, config.device))
 
     def start(self, frame: Frame, points: np.ndarray) -> None:
         pts = np.asarray(points, np.float32).reshape(-1, 2)

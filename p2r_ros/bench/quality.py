@@ -157,7 +157,7 @@ def _metrics(curves: list[np.ndarray], rollouts: list[Episode]) -> dict[str, Any
                 'spearman_episode': spearman(returns[ok], env_ret[ok]),
                 'spearman_step': spearman(steps_m, steps_e)}
 
-    gap = success_gap([c for c in curves], success)
+    gap = success_gap(curves, success)
     return {'all': block(np.ones(len(rollouts), bool)), 'hard': block(hard),
             'gap': None if gap is None else gap.tolist(), 'failed': int((~np.isfinite(returns)).sum())}
 

@@ -243,8 +243,7 @@ def rescore(demo_path: str, episodes: list[str], out: Path, *, cfg: Any, ncfg: A
     from p2r_ros.io.demo_source import load_demo
 
     out.mkdir(parents=True, exist_ok=True)
-    demo_topics = topics
-    demo = load_demo(demo_path, cfg, demo_topics, tolerance_s=ncfg.sync_tolerance_s)
+    demo = load_demo(demo_path, cfg, topics, tolerance_s=ncfg.sync_tolerance_s)
     prepared = save_demo(demo, out / 'demo.npz')
     bags = find_bags(episodes)
     names = episode_names(bags)

@@ -55,12 +55,16 @@ def _raw_array(msg: Any, what: str) -> tuple[np.ndarray, str]:
     return arr, enc
 
 
+def _require_encoding(msg: Any, allowed: tuple[str, ...], what: str, expected: str, hint: str) -> None:
+    if str(msg.encoding) not in allowed:
+        msg_ = f'{what} has encoding {msg.encoding!r}, expected {expected}' + (f'; {hint}' if hint else '')
+        raise InputError(msg_)
+
+
 def color_to_rgb(msg: Any, what: str = 'colour image') -> np.ndarray:
     """sensor_msgs/Image (rgb8, bgr8, rgba8, bgra8, mono8) to ``(H, W, 3) uint8`` RGB."""
-    if str(msg.encoding) not in COLOR_ENCODINGS:
-        msg_ = (f'{what} has encoding {msg.encoding!r}, expected one of {", ".join(COLOR_ENCODINGS)}; '
-                'check that the colour topic carries a colour image')
-        raise InputError(msg_)
+    _require_encoding(msg, COLOR_ENCODINGS, what, f'one of {", ".join(COLOR_ENCODINGS)}',
+                      'check that the colour topic carries a colour image')
     arr, enc = _raw_array(msg, what)
     if enc == 'rgb8':
         return arr
@@ -78,10 +82,8 @@ def depth_to_metres(msg: Any, what: str = 'depth image') -> np.ndarray:
 
     Zero (no return) becomes NaN.
     """
-    if str(msg.encoding) not in DEPTH_ENCODINGS:
-        msg_ = (f'{what} has encoding {msg.encoding!r}, expected 16UC1 (mm) or 32FC1 (m); '
-                'check that the depth topic carries depth registered to colour')
-        raise InputError(msg_)
+    _require_encoding(msg, DEPTH_ENCODINGS, what, '16UC1 (mm) or 32FC1 (m)',
+                      'check that the depth topic carries depth registered to colour')
     arr, enc = _raw_array(msg, what)
     if enc == '32FC1':
         out = arr.astype(np.float32, copy=True)
@@ -93,9 +95,7 @@ def depth_to_metres(msg: Any, what: str = 'depth image') -> np.ndarray:
 
 def mask_to_bool(msg: Any, what: str = 'agent mask') -> np.ndarray:
     """sensor_msgs/Image mono8 (non-zero on the agent) to ``(H, W) bool``."""
-    if str(msg.encoding) not in MASK_ENCODINGS:
-        msg_ = f'{what} has encoding {msg.encoding!r}, expected mono8 (255 on agent pixels)'
-        raise InputError(msg_)
+    _require_encoding(msg, MASK_ENCODINGS, what, 'mono8 (255 on agent pixels)', '')
     arr, _ = _raw_array(msg, what)
     return arr > 0
 
