@@ -22,16 +22,37 @@ def decode_only(bags: list[Path]) -> tuple[int, float]:
     return n, time.perf_counter() - t0
 
 
-def rescoring(bags: list[Path], demo_npz: Path, workers: int) -> tuple[int, float]:
-    """Score every bag against the demo with ``workers`` processes: ``(frames, seconds)``."""
-    from p2r_ros.cli.rescore import run_local
+def _warm_worker(_: int) -> None:
+    """Import what a rescoring worker needs and stay busy briefly, so that every worker starts."""
+    import p2r_ros.cli.rescore  # noqa: F401
+    import p2r_ros.core.episode  # noqa: F401
+    import p2r_ros.io.bag  # noqa: F401
+
+    time.sleep(0.5)
+
+
+def rescoring(bags: list[Path], demo_npz: Path, workers: int) -> tuple[int, float, float]:
+    """Score every bag against the demo with ``workers`` processes: ``(frames, seconds, start_s)``.
+
+    With ``workers`` > 1 the pool is started and warmed first; ``start_s`` is that start-up (spawning
+    and importing), paid once per run, and ``seconds`` the scoring after it.
+    """
+    from p2r_ros.cli.rescore import run_local, worker_pool
     from p2r_ros.io.bag import BagTopics
 
     jobs = [{'demo': str(demo_npz), 'config': config_to_dict(scorer_config()), 'topics': BagTopics().__dict__,
              'tolerance_s': 0.02, 'write_bags': None, 'episode': b.name, 'path': str(b)} for b in bags]
-    t0 = time.perf_counter()
-    n = sum(r.get('frames', 0) for r in run_local(jobs, workers))
-    return n, time.perf_counter() - t0
+    if workers <= 1:
+        t0 = time.perf_counter()
+        n = sum(r.get('frames', 0) for r in run_local(jobs, 1))
+        return n, time.perf_counter() - t0, 0.0
+    with worker_pool(workers) as pool:
+        t0 = time.perf_counter()
+        list(pool.map(_warm_worker, range(workers)))
+        start_s = time.perf_counter() - t0 - 0.5
+        t0 = time.perf_counter()
+        n = sum(r.get('frames', 0) for r in run_local(jobs, workers, pool=pool))
+        return n, time.perf_counter() - t0, start_s
 
 
 def run(data: Path, out_dir: Path, *, max_bags: int = 24, repeats: int = 2) -> dict[str, Any]:
@@ -44,15 +65,18 @@ def run(data: Path, out_dir: Path, *, max_bags: int = 24, repeats: int = 2) -> d
     out_dir.mkdir(parents=True, exist_ok=True)
     demo_npz = save_demo(load_demo(task / 'demo_00', scorer_config()), out_dir / 'throughput_demo.npz')
     best: dict[str, float] = {}
+    pool_start: list[float] = []
     frames = 0
     for _ in range(repeats):  # best of the repeats: the machine is shared and noisy
-        for name, fn in (('decode_only', lambda: decode_only(bags)),
+        for name, fn in (('decode_only', lambda: (*decode_only(bags), 0.0)),
                          ('rescore_1_worker', lambda: rescoring(bags, demo_npz, 1)),
                          ('rescore_2_workers', lambda: rescoring(bags, demo_npz, 2))):
-            n, s = fn()
+            n, s, start_s = fn()
             frames = n
             best[name] = max(best.get(name, 0.0), n / s)
+            if name == 'rescore_2_workers':
+                pool_start.append(start_s)
     return {'task': task.name, 'bags': len(bags), 'frames': frames, 'fps': best,
             'ratio_1_worker_to_floor': best['rescore_1_worker'] / best['decode_only'],
             'scaling_2_workers': best['rescore_2_workers'] / best['rescore_1_worker'],
-            'image_size': None}
+            'pool_start_s': min(pool_start), 'image_size': None}

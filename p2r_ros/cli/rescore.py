@@ -30,6 +30,7 @@ from p2r_ros.errors import P2RError
 
 REWARDS_HEADER = ['episode', 'step', 'stamp_ns', 'reward']
 SUMMARY_HEADER = ['episode', 'path', 'frames', 'return', 'rank']
+SIM_TOPICS = ('/sim/reward', '/sim/success')  # the sim recorder's engineered reward and success flag
 
 
 def episode_names(bags: list[Path]) -> list[str]:
@@ -44,7 +45,7 @@ def score_episode(job: dict[str, Any]) -> dict[str, Any]:
     """Score one bag (runs in a worker process or a Ray task). Never raises for bad input."""
     from p2r_ros.core.demo import load_demo_npz
     from p2r_ros.core.episode import EpisodeScorer
-    from p2r_ros.io.bag import BagFrameReader, BagTopics, read_scalar_topics, write_reward_bag
+    from p2r_ros.io.bag import BagFrameReader, BagTopics, write_reward_bag
 
     t0 = time.monotonic()
     out: dict[str, Any] = {'episode': job['episode'], 'path': job['path'], 'problems': []}
@@ -54,7 +55,8 @@ def score_episode(job: dict[str, Any]) -> dict[str, Any]:
         scorer = EpisodeScorer(demo, cfg)
         rewards, stamps = [], []
         first_rgb = None
-        with BagFrameReader(job['path'], BagTopics(**job['topics']), tolerance_s=job['tolerance_s']) as reader:
+        with BagFrameReader(job['path'], BagTopics(**job['topics']), tolerance_s=job['tolerance_s'],
+                            scalar_topics=SIM_TOPICS) as reader:
             try:
                 for frame in reader.frames():
                     if first_rgb is None:
@@ -74,7 +76,7 @@ def score_episode(job: dict[str, Any]) -> dict[str, Any]:
         record = scorer.end()
         out.update(frames=len(rewards), rewards=rewards, stamps=stamps, episode_return=record.episode_return,
                    dims=record.dims, points=record.num_points, first_rgb=first_rgb)
-        sim = read_scalar_topics(job['path'], ['/sim/reward', '/sim/success'])
+        sim = reader.scalars
         sim_r, sim_s = sim['/sim/reward'], sim['/sim/success']
         if sim_r:
             out['sim_return'] = float(np.mean([v for _, v in sim_r]))
@@ -96,22 +98,36 @@ def score_episode(job: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def run_local(jobs: list[dict[str, Any]], workers: int) -> Iterable[dict[str, Any]]:
-    if workers <= 1:
+def worker_pool(workers: int) -> ProcessPoolExecutor:
+    """A pool of ``workers`` fresh (spawned) processes for :func:`score_episode`."""
+    import multiprocessing as mp
+
+    return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context('spawn'))
+
+
+def run_local(jobs: list[dict[str, Any]], workers: int, *,
+              pool: ProcessPoolExecutor | None = None) -> Iterable[dict[str, Any]]:
+    """Score ``jobs`` in this process (``workers`` <= 1) or on a process pool, yielding results as they finish.
+
+    ``pool``: an already started pool to use (it is left running); by default one is made and shut down.
+    """
+    if workers <= 1 and pool is None:
         for job in jobs:
             yield score_episode(job)
         return
-    import multiprocessing as mp
-
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context('spawn')) as pool:
-        futures = [pool.submit(score_episode, j) for j in jobs]
-        try:
-            for f in as_completed(futures):
-                yield f.result()
-        except BaseException:
-            for f in futures:
-                f.cancel()
-            raise
+    own = pool is None
+    pool = worker_pool(workers) if own else pool
+    futures = [pool.submit(score_episode, j) for j in jobs]
+    try:
+        for f in as_completed(futures):
+            yield f.result()
+    except BaseException:
+        for f in futures:
+            f.cancel()
+        raise
+    finally:
+        if own:
+            pool.shutdown(wait=True, cancel_futures=True)
 
 
 def run_ray(jobs: list[dict[str, Any]], address: str) -> Iterable[dict[str, Any]]:

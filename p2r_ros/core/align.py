@@ -98,26 +98,12 @@ def fit_similarity3d(
         inliers[idx] = True
         return Alignment('similarity3d', np.eye(3), t, 1.0, inliers)
     s_, d_ = src[idx], dst[idx]
-    p = None
-    if confidence is not None:
-        c = np.clip(np.asarray(confidence, dtype=np.float64)[idx], 1e-3, None)
-        p = c / c.sum()
-    rng = np.random.default_rng(seed)
-    best_count, best_err, best = -1, np.inf, None
-    for _ in range(iterations):
-        sample = rng.choice(len(idx), size=3, replace=False, p=p)
-        a = s_[sample]
-        if np.linalg.norm(np.cross(a[1] - a[0], a[2] - a[0])) < 1e-9:
-            continue
-        R, t, s = umeyama(a, d_[sample])
-        if not (0.2 < s < 5.0):
-            continue
-        err = np.linalg.norm(s * s_ @ R.T + t - d_, axis=1)
-        inl = err < threshold
-        count = int(inl.sum())
-        mean_err = float(err[inl].mean()) if count else np.inf
-        if count > best_count or (count == best_count and mean_err < best_err):
-            best_count, best_err, best = count, mean_err, inl
+    c = np.ones(len(idx)) if confidence is None else np.clip(np.asarray(confidence, np.float64)[idx], 1e-3, None)
+    # Weighted sampling without replacement, all samples at once (Gumbel top-k).
+    keys = np.log(c / c.sum()) + np.random.default_rng(seed).gumbel(size=(iterations, len(idx)))
+    samples = np.argpartition(-keys, 2, axis=1)[:, :3]
+    best = _best_hypothesis(s_, d_, samples, threshold)
+    best_count = -1 if best is None else int(best.sum())
     if best is None or best_count < 3:
         t = np.median(d_ - s_, axis=0)
         inliers[idx] = True
@@ -131,6 +117,46 @@ def fit_similarity3d(
         best = refined
     inliers[idx[best]] = True
     return Alignment('similarity3d', R, t, s, inliers)
+
+
+def _umeyama_batch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`umeyama` (unweighted) on a stack of samples ``(m, k, d)``: ``(R (m,d,d), t (m,d), s (m,))``."""
+    mu_s, mu_d = src.mean(axis=1), dst.mean(axis=1)
+    xs, xd = src - mu_s[:, None], dst - mu_d[:, None]
+    k, d = src.shape[1], src.shape[2]
+    cov = np.einsum('mki,mkj->mij', xd, xs) / k
+    U, S, Vt = np.linalg.svd(cov)
+    sign = np.where(np.linalg.det(U) * np.linalg.det(Vt) < 0, -1.0, 1.0)
+    D = np.ones((len(src), d))
+    D[:, -1] = sign
+    R = U @ (D[:, :, None] * Vt)
+    var_s = (xs ** 2).sum(axis=(1, 2)) / k
+    s = np.where(var_s > 1e-12, (S * D).sum(axis=1) / np.maximum(var_s, 1e-300), 1.0)
+    t = mu_d - s[:, None] * np.einsum('mij,mj->mi', R, mu_s)
+    return R, t, s
+
+
+def _best_hypothesis(src: np.ndarray, dst: np.ndarray, samples: np.ndarray, threshold: float) -> np.ndarray | None:
+    """The inlier mask of the best RANSAC hypothesis over ``samples`` (``(m, 3)`` row indices).
+
+    Best = most inliers, then the lowest mean inlier error, then the earliest sample; samples
+    that are collinear or whose scale is outside (0.2, 5) are skipped. None when all are.
+    """
+    a = src[samples]
+    area = np.linalg.norm(np.cross(a[:, 1] - a[:, 0], a[:, 2] - a[:, 0]), axis=1)
+    R, t, s = _umeyama_batch(a, dst[samples])
+    ok = (area >= 1e-9) & (s > 0.2) & (s < 5.0)
+    if not ok.any():
+        return None
+    R, t, s = R[ok], t[ok], s[ok]
+    pred = s[:, None, None] * np.einsum('nj,mij->mni', src, R) + t[:, None]
+    err = np.linalg.norm(pred - dst[None], axis=2)
+    inl = err < threshold
+    count = inl.sum(axis=1)
+    with np.errstate(invalid='ignore', divide='ignore'):
+        mean_err = np.where(count > 0, (err * inl).sum(axis=1) / count, np.inf)
+    top = np.flatnonzero(count == count.max())
+    return inl[top[np.argmin(mean_err[top])]]
 
 
 def fit_translation2d(src: np.ndarray, dst: np.ndarray, *, threshold: float) -> Alignment:

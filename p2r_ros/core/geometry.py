@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 
@@ -30,23 +32,37 @@ def sample_depth(
     """
     h, w = depth.shape
     pts = np.asarray(points, dtype=np.float64)
-    out = np.full(len(pts), np.nan)
-    if len(pts) == 0:
-        return out
+    n = len(pts)
+    if n == 0:
+        return np.full(0, np.nan)
+    # A few whole-array operations per frame: this runs for every frame of every episode, and at
+    # tens of points numpy's per-call overhead, not the arithmetic, is what costs.
     finite = np.isfinite(pts).all(axis=1)
-    u = np.clip(np.rint(np.where(finite, pts[:, 0], 0)).astype(int), 0, w - 1)
-    v = np.clip(np.rint(np.where(finite, pts[:, 1], 0)).astype(int), 0, h - 1)
+    top = (w - 1, h - 1)
+    centre = np.minimum(np.maximum(np.rint(np.where(finite[:, None], pts, 0.0)).astype(np.intp), 0), top)
+    uv = np.minimum(np.maximum(centre[:, None, :] + _window_offsets(radius), 0), top)
+    win = np.take(depth, uv[..., 1] * w + uv[..., 0]).astype(np.float64)
+    valid = (win >= min_depth) & (win <= max_depth)  # False for NaN and inf too
+    counts = valid.sum(axis=1)
+    # 25th percentile of each window's valid values, interpolated linearly like np.percentile.
+    srt = np.sort(np.where(valid, win, _NO_DEPTH), axis=1)
+    last = np.maximum(counts - 1, 0)
+    pos = 0.25 * last
+    lo = pos.astype(np.intp)
+    rows = np.arange(n)
+    z = srt[rows, lo]
+    z = z + (srt[rows, np.minimum(lo + 1, last)] - z) * (pos - lo)
+    return np.where((counts > 0) & finite, z, np.nan)
+
+
+_NO_DEPTH = 1e30  # sorts after every valid depth; never read for a window with a valid value
+
+
+@functools.lru_cache(maxsize=8)
+def _window_offsets(radius: int) -> np.ndarray:
+    """``(1, (2r+1)^2, 2)`` ``(du, dv)`` offsets of a square window, row-major."""
     offs = np.arange(-radius, radius + 1)
-    du, dv = np.meshgrid(offs, offs)
-    uu = np.clip(u[:, None] + du.ravel()[None], 0, w - 1)
-    vv = np.clip(v[:, None] + dv.ravel()[None], 0, h - 1)
-    win = depth[vv, uu].astype(np.float64)
-    valid = np.isfinite(win) & (win >= min_depth) & (win <= max_depth)
-    win = np.where(valid, win, np.nan)
-    has = valid.any(axis=1) & finite
-    if has.any():
-        out[has] = np.nanpercentile(win[has], 25, axis=1)
-    return out
+    return np.stack([np.tile(offs, len(offs)), np.repeat(offs, len(offs))], axis=1)[None]
 
 
 def unproject(points: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:

@@ -24,7 +24,7 @@ def pointwise_distance(a: np.ndarray, b: np.ndarray) -> float:
     ok = np.isfinite(a).all(axis=1) & np.isfinite(b).all(axis=1)
     if not ok.any():
         return float('nan')
-    return float(np.linalg.norm(a[ok] - b[ok], axis=1).mean())
+    return float(np.sqrt(((a[ok] - b[ok]) ** 2).sum(axis=1)).mean())
 
 
 def frame_costs(x: np.ndarray, demo: np.ndarray) -> np.ndarray:

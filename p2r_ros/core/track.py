@@ -11,6 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Callable, Protocol
 
+import functools
+
 import cv2
 import numpy as np
 
@@ -157,9 +159,10 @@ class LucasKanadeTracker:
         self._points = pts.copy()
         self._anchor = pts.copy()
         self._velocity = np.zeros_like(pts)
-        self._ref = _patches(self._prev_gray, pts, self.appearance_patch)
+        ref = _patches(self._prev_gray, pts, self.appearance_patch)
         # NCC of nearly flat patches is noise: check appearance only where there is texture.
-        self._textured = self._ref.reshape(len(pts), -1).std(axis=1) > 6.0
+        self._textured = ref.reshape(len(pts), -1).std(axis=1) > 6.0
+        self._ref, self._ref_norm = _centred(ref)
 
     def step(self, frame: Frame) -> TrackStep:
         if self._prev_gray is None or self._points is None or self._anchor is None:
@@ -182,16 +185,16 @@ class LucasKanadeTracker:
             gray, self._prev_gray, p1, None, winSize=self.window, maxLevel=self.levels,
             criteria=self.criteria)
         new = p1.reshape(-1, 2)
-        fb = np.linalg.norm(p0r.reshape(-1, 2) - prev, axis=1)
+        fb = np.sqrt(((p0r.reshape(-1, 2) - prev) ** 2).sum(axis=1))
         h, w = gray.shape
-        inside = (new[:, 0] >= 0) & (new[:, 0] <= w - 1) & (new[:, 1] >= 0) & (new[:, 1] <= h - 1)
-        visible = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < self.fb_threshold) & inside
-        visible &= np.isfinite(new).all(axis=1)
+        top = np.array([w - 1, h - 1], np.float32)
+        inside = ((new >= 0) & (new <= top)).all(axis=1)  # False for NaN as well
+        visible = (st1 & st2).ravel().astype(bool) & (fb < self.fb_threshold) & inside
         # Drift check: a point dragged off its surface (by an object edge or the agent) no longer
         # looks like it did in the first frame.
         idx = np.flatnonzero(visible & self._textured)
         if idx.size:
-            ncc = _patch_ncc(self._ref[idx], _patches(gray, new[idx], self.appearance_patch))
+            ncc = _ncc_centred(self._ref[idx], self._ref_norm[idx], _patches(gray, new[idx], self.appearance_patch))
             visible[idx[ncc < self.appearance_threshold]] = False
         if self.use_agent_mask and frame.agent_mask is not None:
             # A point on the agent, or whose LK window is largely agent (it would be dragged), is hidden.
@@ -200,8 +203,7 @@ class LucasKanadeTracker:
             visible &= ~mask_at(mask, new) & (sample_image(share, new) < self.max_agent_share)
         new = np.where(np.isfinite(new), new, prev)
         out = propagate_hidden(prev, new, visible, self._anchor, self._velocity).astype(np.float32)
-        out[:, 0] = np.clip(out[:, 0], 0, w - 1)
-        out[:, 1] = np.clip(out[:, 1], 0, h - 1)
+        np.minimum(np.maximum(out, 0.0, out=out), top, out=out)
         self._velocity = out - prev
         self._prev_gray = gray
         self._points = out
@@ -216,26 +218,41 @@ def sample_image(img: np.ndarray, points: np.ndarray) -> np.ndarray:
     return img[v, u]
 
 
+@functools.lru_cache(maxsize=8)
+def _patch_grid(size: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(1, size, size)`` column and row offsets of a patch centred on its point."""
+    offs = np.arange(size, dtype=np.float32) - (size - 1) / 2
+    return np.broadcast_to(offs[None, None, :], (1, size, size)), np.broadcast_to(offs[None, :, None], (1, size, size))
+
+
 def _patches(gray: np.ndarray, points: np.ndarray, size: int) -> np.ndarray:
     """``(n, size, size) float32`` bilinear patches of ``gray`` centred on ``points`` (one remap call)."""
     n = len(points)
     if n == 0:
         return np.zeros((0, size, size), np.float32)
-    offs = np.arange(size, dtype=np.float32) - (size - 1) / 2
+    gx, gy = _patch_grid(size)
     pts = np.asarray(points, np.float32)
-    map_x = (pts[:, 0, None, None] + offs[None, None, :]).repeat(size, axis=1).reshape(n * size, size)
-    map_y = (pts[:, 1, None, None] + offs[None, :, None]).repeat(size, axis=2).reshape(n * size, size)
+    map_x = (pts[:, 0, None, None] + gx).reshape(n * size, size)
+    map_y = (pts[:, 1, None, None] + gy).reshape(n * size, size)
     out = cv2.remap(gray.astype(np.float32), map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     return out.reshape(n, size, size)
 
 
+def _centred(patches: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Patches as mean-free rows ``(n, k)`` and their norms ``(n,)``."""
+    a = patches.reshape(len(patches), -1)
+    a = a - a.mean(axis=1, keepdims=True)
+    return a, np.sqrt((a * a).sum(axis=1))
+
+
 def _patch_ncc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``(n,)`` normalized cross-correlation of corresponding patches; 1 for two flat patches."""
-    a = a.reshape(len(a), -1)
-    b = b.reshape(len(b), -1)
-    a = a - a.mean(axis=1, keepdims=True)
-    b = b - b.mean(axis=1, keepdims=True)
-    na, nb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
+    return _ncc_centred(*_centred(a), b)
+
+
+def _ncc_centred(a: np.ndarray, na: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """:func:`_patch_ncc` with the first patches already :func:`_centred`."""
+    b, nb = _centred(b)
     flat = (na < 1e-3) & (nb < 1e-3)
     ncc = (a * b).sum(axis=1) / np.maximum(na * nb, 1e-6)
     return np.where(flat, 1.0, ncc)

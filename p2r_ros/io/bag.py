@@ -120,13 +120,16 @@ class BagFrameReader:
     """
 
     def __init__(self, path: str | Path, topics: BagTopics = BagTopics(), *, tolerance_s: float = 0.02,
-                 use_depth: bool = True, use_agent_mask: bool = True) -> None:
+                 use_depth: bool = True, use_agent_mask: bool = True, scalar_topics: Sequence[str] = ()) -> None:
         self.path = Path(path)
         self.topics = topics
         self.tolerance_ns = int(tolerance_s * 1e9)
         self.use_depth = use_depth and bool(topics.depth)
         self.use_mask = use_agent_mask and bool(topics.agent_mask)
         self.problems: list[str] = []
+        #: ``{topic: [(log time ns, value), ...]}`` of the std_msgs scalar ``scalar_topics``, filled
+        #: by :meth:`frames` in the same pass as the images (an absent topic stays []).
+        self.scalars: dict[str, list[tuple[int, float]]] = {name: [] for name in scalar_topics}
         self._reader: Any = None
         self.frame_count = 0
 
@@ -198,9 +201,10 @@ class BagFrameReader:
             self._problem(f'depth on {t.depth} but no camera_info on {t.camera_info}; depth cannot be '
                           'lifted to 3-D without intrinsics and is ignored')
             depth = []
-        wanted += depth + mask + info
-        roles = {c.id: role for role, conns in (('color', color), ('depth', depth), ('mask', mask), ('info', info))
-                 for c in conns}
+        scalar = [c for c in self._reader.connections if c.topic in self.scalars]
+        wanted += depth + mask + info + scalar
+        roles = {c.id: role for role, conns in (('color', color), ('depth', depth), ('mask', mask), ('info', info),
+                                                ('scalar', scalar)) for c in conns}
         pending: deque[tuple[int, np.ndarray]] = deque()
         buffers: dict[str, deque[tuple[int, Any]]] = {'depth': deque(maxlen=64), 'mask': deque(maxlen=64)}
         latest = {'depth': -1, 'mask': -1}
@@ -239,6 +243,9 @@ class BagFrameReader:
                     msg = self._reader.deserialize(raw, conn.msgtype)
                 except Exception as err:
                     self._problem(f'a message on {conn.topic} could not be decoded ({err}); skipped')
+                    continue
+                if role == 'scalar':
+                    self.scalars[conn.topic].append((int(log_ns), float(msg.data)))
                     continue
                 stamp = _stamp_ns(msg, log_ns)
                 try:
