@@ -44,6 +44,6 @@ p2r_reward:
     sync_tolerance_s: 0.02
     sync_timeout_s: 0.5
     max_frame_age_s: 1.0
-    frame_queue_size: 2
+    frame_queue_size: 4
     publish_debug_image: false
     diagnostics_period_s: 1.0

@@ -145,8 +145,9 @@ NODE_PARAMETERS: tuple[ParamSpec, ...] = (
               'dropped.', low=0.0, high=60.0, unit='s'),
     ParamSpec('max_frame_age_s', 1.0, 'An episode starts only on a frame received at most this long ago.',
               low=0.01, high=3600.0, unit='s'),
-    ParamSpec('frame_queue_size', 2, 'Frames waiting for the worker thread; newer frames push out older '
-              'ones, which are counted as dropped.', low=1, high=1000),
+    ParamSpec('frame_queue_size', 4, 'Frames waiting for the worker thread; newer frames push out older '
+              'ones, which are counted as dropped. A few frames of slack absorb scheduling jitter (each '
+              'dropped frame is a step without a reward); 1 keeps only the newest.', low=1, high=1000),
     ParamSpec('publish_debug_image', False, 'Publish ~/debug_image with matched and tracked points.'),
     ParamSpec('diagnostics_period_s', 1.0, 'Period of /diagnostics.', low=0.1, high=60.0, unit='s'),
 )

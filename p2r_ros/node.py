@@ -9,6 +9,7 @@ and counted. See ``msg_docs/`` for the interface.
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from collections import deque
@@ -36,6 +37,7 @@ from p2r_ros.io.demo_source import load_demo
 from p2r_ros.io.sync import StampSynchronizer, SyncedGroup
 
 NODE_NAME = 'p2r_reward'
+SWITCH_INTERVAL_S = 0.0005  # the GIL switch interval of the node process
 #: Topics and services, relative or private so that remapping works (documented in msg_docs/).
 SUBSCRIPTIONS = {
     'color/image_raw': 'sensor_msgs/msg/Image',
@@ -66,10 +68,6 @@ def _descriptor(spec: ParamSpec) -> ParameterDescriptor:
         d.floating_point_range = [FloatingPointRange(from_value=float(spec.low), to_value=float(spec.high),
                                                      step=0.0)]
     return d
-
-
-def _stamp_ns(header: Any) -> int:
-    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
 
 
 class RewardNode(Node):
@@ -108,12 +106,14 @@ class RewardNode(Node):
             need_depth=cfg.use_depth, need_mask=cfg.use_agent_mask_topic,
             tolerance_ns=int(cfg.sync_tolerance_s * 1e9), timeout_ns=int(cfg.sync_timeout_s * 1e9))
         qos = qos_profile_sensor_data
-        self.create_subscription(Image, 'color/image_raw', self._on_color, qos)
+        # Images arrive serialized (raw=True) and are read in place by images.image_from_cdr: rclpy's
+        # deserialisation would copy every pixel buffer into Python objects on the executor thread.
+        self.create_subscription(Image, 'color/image_raw', self._on_color, qos, raw=True)
         self.create_subscription(CameraInfo, 'color/camera_info', self._on_info, qos)
         if cfg.use_depth:
-            self.create_subscription(Image, 'depth/image_raw', self._on_depth, qos)
+            self.create_subscription(Image, 'depth/image_raw', self._on_depth, qos, raw=True)
         if cfg.use_agent_mask_topic:
-            self.create_subscription(Image, 'agent_mask', self._on_mask, qos)
+            self.create_subscription(Image, 'agent_mask', self._on_mask, qos, raw=True)
         out_qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
         self.reward_pub = self.create_publisher(Float32, '~/reward', out_qos)
         self.return_pub = self.create_publisher(Float32, '~/episode_return', QoSProfile(depth=10))
@@ -215,15 +215,30 @@ class RewardNode(Node):
                 self._queue.append(g)
             self._queue_cv.notify()
 
-    def _on_color(self, msg: Image) -> None:
+    def _parse(self, raw: bytes, topic: str) -> images.RawImage | None:
+        try:
+            return images.image_from_cdr(raw, topic)
+        except P2RError as err:
+            self.counters['frames_rejected'] += 1
+            self._latest_frame_error = str(err)
+            self.get_logger().warning(f'message dropped: {err}', throttle_duration_sec=2.0)
+            return None
+
+    def _on_color(self, raw: bytes) -> None:
         self.counters['frames_in'] += 1
-        self._enqueue(self.sync.add_color(_stamp_ns(msg.header), msg, self._now_ns()))
+        msg = self._parse(raw, 'color/image_raw')
+        if msg is not None:
+            self._enqueue(self.sync.add_color(msg.stamp_ns, msg, self._now_ns()))
 
-    def _on_depth(self, msg: Image) -> None:
-        self._enqueue(self.sync.add_depth(_stamp_ns(msg.header), msg, self._now_ns()))
+    def _on_depth(self, raw: bytes) -> None:
+        msg = self._parse(raw, 'depth/image_raw')
+        if msg is not None:
+            self._enqueue(self.sync.add_depth(msg.stamp_ns, msg, self._now_ns()))
 
-    def _on_mask(self, msg: Image) -> None:
-        self._enqueue(self.sync.add_mask(_stamp_ns(msg.header), msg, self._now_ns()))
+    def _on_mask(self, raw: bytes) -> None:
+        msg = self._parse(raw, 'agent_mask')
+        if msg is not None:
+            self._enqueue(self.sync.add_mask(msg.stamp_ns, msg, self._now_ns()))
 
     def _on_info(self, msg: CameraInfo) -> None:
         try:
@@ -340,7 +355,8 @@ class RewardNode(Node):
                 response.message = ('no camera frame received yet on color/image_raw'
                                     + (' (with depth/image_raw)' if self.node_cfg.use_depth else '')
                                     + (' (with agent_mask)' if self.node_cfg.use_agent_mask_topic else '')
-                                    + '; check the camera topics and remappings, then call again')
+                                    + '; check the camera topics and remappings, then call again'
+                                    + (f' (last problem: {self._latest_frame_error})' if self._latest_frame_error else ''))
                 return response
             try:
                 frame = self._to_frame(group)
@@ -428,6 +444,9 @@ class RewardNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
+    # The executor thread (receiving images) and the worker (scoring) share the GIL; a shorter
+    # switch interval than Python's 5 ms lets received images through sooner (docs/performance.md).
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     rclpy.init(args=args)
     node = None
     try:
@@ -436,8 +455,6 @@ def main(args: list[str] | None = None) -> None:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except P2RError as err:
-        import sys
-
         print(f'reward_node: {err}', file=sys.stderr)
     finally:
         if node is not None:

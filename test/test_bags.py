@@ -66,7 +66,7 @@ def test_bag_replays_with_rosbags_and_mcap(bag):
     for topic, s in stamps.items():
         assert np.all(np.diff(s) > 0), f'{topic} stamps are not increasing'
     for d in depth_m:  # metric: the scene lies between 0.3 m and 6 m of the camera (sky: no return)
-        valid = d[np.isfinite(d)]
+        valid = d[np.isfinite(d) & (d > 0)]  # 0 and NaN: no return
         assert valid.size > 0.5 * d.size and 0.3 < valid.min() and valid.max() < 6.0
 
 
@@ -166,9 +166,24 @@ def test_image_conversion_honours_step_endianness_and_encoding():
     assert np.array_equal(bgr[..., ::-1], rgb)
     mm = np.array([[1000, 0], [2500, 65535]], '>u2')
     d = images.depth_to_metres(_img(2, 2, '16UC1', 4, mm.tobytes(), big=1))
-    assert d[0, 0] == pytest.approx(1.0) and np.isnan(d[0, 1]) and d[1, 0] == pytest.approx(2.5)
+    assert d[0, 0] == pytest.approx(1.0) and d[0, 1] == 0.0 and d[1, 0] == pytest.approx(2.5)  # 0: no return
     f = np.array([[1.5, np.nan]], '<f4')
     assert images.depth_to_metres(_img(1, 2, '32FC1', 8, f.tobytes()))[0, 0] == pytest.approx(1.5)
+    # A serialized Image (what the node's raw subscriptions get) reads back without rclpy, pixels in place.
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import Image
+
+    px = np.arange(4 * 5 * 3, dtype=np.uint8).reshape(4, 5, 3)
+    for frame_id in ('', 'c', 'cam', 'camera_optical_frame'):
+        m = Image(height=4, width=5, encoding='rgb8', is_bigendian=0, step=15, data=px.tobytes())
+        m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id = 7, 123, frame_id
+        raw = images.image_from_cdr(serialize_message(m))
+        assert (raw.stamp_ns, raw.frame_id, raw.encoding, raw.step) == (7_000_000_123, frame_id, 'rgb8', 15)
+        assert np.array_equal(images.color_to_rgb(raw), px)
+    with pytest.raises(InputError, match='truncated'):
+        images.image_from_cdr(serialize_message(m)[:40])
+    with pytest.raises(InputError, match='not a plain-CDR'):
+        images.image_from_cdr(b'\x07\x07\x00\x00')
     with pytest.raises(InputError, match="encoding 'rgb8', expected 16UC1"):
         images.depth_to_metres(_img(1, 1, 'rgb8', 3, b'abc'))
     with pytest.raises(InputError, match='truncated'):

@@ -22,7 +22,7 @@ def sample_depth(
     nearer surface (the tracked object, not the background behind it) wins.
 
     Args:
-        depth: ``(H, W) float32`` metres; NaN, inf, 0 or out-of-range values are invalid.
+        depth: ``(H, W) float32`` metres; NaN, inf, 0 (no return) and out-of-range values are invalid.
         points: ``(n, 2)`` pixel ``(u, v)``.
         min_depth, max_depth: valid range, metres.
         radius: window radius, pixels.
@@ -42,7 +42,7 @@ def sample_depth(
     centre = np.minimum(np.maximum(np.rint(np.where(finite[:, None], pts, 0.0)).astype(np.intp), 0), top)
     uv = np.minimum(np.maximum(centre[:, None, :] + _window_offsets(radius), 0), top)
     win = np.take(depth, uv[..., 1] * w + uv[..., 0]).astype(np.float64)
-    valid = (win >= min_depth) & (win <= max_depth)  # False for NaN and inf too
+    valid = (win > 0) & (win >= min_depth) & (win <= max_depth)  # False for NaN and inf too
     counts = valid.sum(axis=1)
     # 25th percentile of each window's valid values, interpolated linearly like np.percentile.
     srt = np.sort(np.where(valid, win, _NO_DEPTH), axis=1)
@@ -97,5 +97,5 @@ def lift_points(
 
 def valid_depth_fraction(depth: np.ndarray, *, min_depth: float, max_depth: float) -> float:
     """Fraction of pixels of ``depth`` that hold a usable value."""
-    ok = np.isfinite(depth) & (depth >= min_depth) & (depth <= max_depth)
+    ok = (depth > 0) & (depth >= min_depth) & (depth <= max_depth)  # NaN, inf and 0 (no return) are not
     return float(ok.mean()) if depth.size else 0.0

@@ -147,7 +147,7 @@ class LucasKanadeTracker:
         self.criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
         self.appearance_patch = 9
         self.appearance_threshold = float(appearance_threshold)
-        self._prev_gray: np.ndarray | None = None
+        self._prev_rgb: np.ndarray | None = None
         self._points: np.ndarray | None = None
         self._anchor: np.ndarray | None = None
         self._ref: np.ndarray | None = None
@@ -155,38 +155,59 @@ class LucasKanadeTracker:
 
     def start(self, frame: Frame, points: np.ndarray) -> None:
         pts = np.asarray(points, dtype=np.float32).reshape(-1, 2)
-        self._prev_gray = to_gray(frame.rgb)
+        self._prev_rgb = frame.rgb
         self._points = pts.copy()
         self._anchor = pts.copy()
         self._velocity = np.zeros_like(pts)
-        ref = _patches(self._prev_gray, pts, self.appearance_patch)
+        ref = _patches(frame.rgb, pts, self.appearance_patch)
         # NCC of nearly flat patches is noise: check appearance only where there is texture.
         self._textured = ref.reshape(len(pts), -1).std(axis=1) > 6.0
         self._ref, self._ref_norm = _centred(ref)
 
+    def roi(self, points: np.ndarray, w: int, h: int) -> tuple[int, int, int, int]:
+        """``(x0, y0, x1, y1)``: the image region Lucas-Kanade needs to track ``points``.
+
+        The points' bounding box grown by ``(window + 8) * 2**levels`` px (the pyramid's reach at
+        its coarsest level, plus its smoothing kernels), with the corner on a multiple of
+        ``2**levels`` so that the crop's pyramid samples the same pixels as the full image's.
+        """
+        scale = 1 << self.levels
+        margin = (max(self.window) + 8) * scale
+        finite = points[np.isfinite(points).all(axis=1)]
+        if len(finite) == 0:
+            return 0, 0, w, h
+        lo = np.floor(finite.min(axis=0)).astype(int) - margin
+        hi = np.ceil(finite.max(axis=0)).astype(int) + margin + 1
+        x0, y0 = (max(0, int(v)) // scale * scale for v in lo)
+        return x0, y0, min(w, int(hi[0])), min(h, int(hi[1]))
+
     def step(self, frame: Frame) -> TrackStep:
-        if self._prev_gray is None or self._points is None or self._anchor is None:
+        if self._prev_rgb is None or self._points is None or self._anchor is None:
             msg = 'tracker stepped before start(); call start(first_frame, points) first'
             raise InputError(msg)
-        gray = to_gray(frame.rgb)
-        if gray.shape != self._prev_gray.shape:
-            msg = (f'frame size changed from {self._prev_gray.shape[1]}x{self._prev_gray.shape[0]} to '
-                   f'{gray.shape[1]}x{gray.shape[0]} px during tracking; end the episode and start a new one')
+        rgb, prev_rgb = frame.rgb, self._prev_rgb
+        if rgb.shape != prev_rgb.shape:
+            msg = (f'frame size changed from {prev_rgb.shape[1]}x{prev_rgb.shape[0]} to '
+                   f'{rgb.shape[1]}x{rgb.shape[0]} px during tracking; end the episode and start a new one')
             raise InputError(msg)
         prev = self._points
+        self._prev_rgb = rgb
         if len(prev) == 0:
-            self._prev_gray = gray
             return TrackStep(prev.copy(), np.zeros(0, dtype=bool))
-        p0 = prev.reshape(-1, 1, 2)
+        h, w = rgb.shape[:2]
+        # Lucas-Kanade sees only a window around the points (with a margin wider than anything the
+        # pyramid can reach), so that the cost follows the object's size, not the camera's; only
+        # that window is converted to gray.
+        x0, y0, x1, y1 = self.roi(prev, w, h)
+        off = np.array([x0, y0], np.float32)
+        a, b = to_gray(prev_rgb[y0:y1, x0:x1]), to_gray(rgb[y0:y1, x0:x1])
         p1, st1, _ = cv2.calcOpticalFlowPyrLK(
-            self._prev_gray, gray, p0, None, winSize=self.window, maxLevel=self.levels,
+            a, b, (prev - off).reshape(-1, 1, 2), None, winSize=self.window, maxLevel=self.levels,
             criteria=self.criteria)
         p0r, st2, _ = cv2.calcOpticalFlowPyrLK(
-            gray, self._prev_gray, p1, None, winSize=self.window, maxLevel=self.levels,
-            criteria=self.criteria)
-        new = p1.reshape(-1, 2)
-        fb = np.sqrt(((p0r.reshape(-1, 2) - prev) ** 2).sum(axis=1))
-        h, w = gray.shape
+            b, a, p1, None, winSize=self.window, maxLevel=self.levels, criteria=self.criteria)
+        new = p1.reshape(-1, 2) + off
+        fb = np.sqrt(((p0r.reshape(-1, 2) + off - prev) ** 2).sum(axis=1))
         top = np.array([w - 1, h - 1], np.float32)
         inside = ((new >= 0) & (new <= top)).all(axis=1)  # False for NaN as well
         visible = (st1 & st2).ravel().astype(bool) & (fb < self.fb_threshold) & inside
@@ -194,7 +215,7 @@ class LucasKanadeTracker:
         # looks like it did in the first frame.
         idx = np.flatnonzero(visible & self._textured)
         if idx.size:
-            ncc = _ncc_centred(self._ref[idx], self._ref_norm[idx], _patches(gray, new[idx], self.appearance_patch))
+            ncc = _ncc_centred(self._ref[idx], self._ref_norm[idx], _patches(rgb, new[idx], self.appearance_patch))
             visible[idx[ncc < self.appearance_threshold]] = False
         if self.use_agent_mask and frame.agent_mask is not None:
             # A point on the agent, or whose LK window is largely agent (it would be dragged), is hidden.
@@ -205,7 +226,6 @@ class LucasKanadeTracker:
         out = propagate_hidden(prev, new, visible, self._anchor, self._velocity).astype(np.float32)
         np.minimum(np.maximum(out, 0.0, out=out), top, out=out)
         self._velocity = out - prev
-        self._prev_gray = gray
         self._points = out
         return TrackStep(out.copy(), visible)
 
@@ -225,16 +245,32 @@ def _patch_grid(size: int) -> tuple[np.ndarray, np.ndarray]:
     return np.broadcast_to(offs[None, None, :], (1, size, size)), np.broadcast_to(offs[None, :, None], (1, size, size))
 
 
-def _patches(gray: np.ndarray, points: np.ndarray, size: int) -> np.ndarray:
-    """``(n, size, size) float32`` bilinear patches of ``gray`` centred on ``points`` (one remap call)."""
+def _patches(image: np.ndarray, points: np.ndarray, size: int) -> np.ndarray:
+    """``(n, size, size) float32`` bilinear gray patches of ``image`` centred on ``points`` (one remap call).
+
+    ``image`` is gray ``(H, W)`` or RGB ``(H, W, 3)``; only the region the patches read is converted
+    (a large image costs more than the patches).
+    """
     n = len(points)
     if n == 0:
         return np.zeros((0, size, size), np.float32)
     gx, gy = _patch_grid(size)
     pts = np.asarray(points, np.float32)
-    map_x = (pts[:, 0, None, None] + gx).reshape(n * size, size)
-    map_y = (pts[:, 1, None, None] + gy).reshape(n * size, size)
-    out = cv2.remap(gray.astype(np.float32), map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    h, w = image.shape[:2]
+    reach = size // 2 + 2
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    if np.isfinite(lo).all() and np.isfinite(hi).all():
+        x0, y0 = min(max(0, int(np.floor(lo[0])) - reach), w - 1), min(max(0, int(np.floor(lo[1])) - reach), h - 1)
+        x1 = max(min(w, int(np.ceil(hi[0])) + reach + 1), x0 + 1)
+        y1 = max(min(h, int(np.ceil(hi[1])) + reach + 1), y0 + 1)
+    else:
+        x0, y0, x1, y1 = 0, 0, w, h
+    region = image[y0:y1, x0:x1]
+    if region.ndim == 3:
+        region = to_gray(region)
+    map_x = (pts[:, 0, None, None] - np.float32(x0) + gx).reshape(n * size, size)
+    map_y = (pts[:, 1, None, None] - np.float32(y0) + gy).reshape(n * size, size)
+    out = cv2.remap(region.astype(np.float32), map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     return out.reshape(n, size, size)
 
 

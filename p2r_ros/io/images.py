@@ -8,6 +8,8 @@ and ``encoding`` are honoured, and what is not supported is refused with a clear
 
 from __future__ import annotations
 
+import struct
+from dataclasses import dataclass
 from typing import Any
 
 import cv2
@@ -51,7 +53,7 @@ def _raw_array(msg: Any, what: str) -> tuple[np.ndarray, str]:
     arr = np.ascontiguousarray(rows).view(dt).reshape(h, w, ch) if ch > 1 else \
         np.ascontiguousarray(rows).view(dt).reshape(h, w)
     if itemsize > 1:
-        arr = arr.astype(np.dtype(dtype).newbyteorder('='))
+        arr = arr.astype(np.dtype(dtype).newbyteorder('='), copy=False)  # a copy only when byte-swapping
     return arr, enc
 
 
@@ -80,16 +82,16 @@ def color_to_rgb(msg: Any, what: str = 'colour image') -> np.ndarray:
 def depth_to_metres(msg: Any, what: str = 'depth image') -> np.ndarray:
     """sensor_msgs/Image 16UC1/mono16 (millimetres) or 32FC1 (metres) to ``(H, W) float32`` metres.
 
-    Zero (no return) becomes NaN.
+    Zero stays zero and, like NaN and inf, means no return: :mod:`p2r_ros.core.geometry` treats it
+    as invalid. Native-order 32FC1 comes back as a read-only view of the message buffer (no copy).
     """
     _require_encoding(msg, DEPTH_ENCODINGS, what, '16UC1 (mm) or 32FC1 (m)',
                       'check that the depth topic carries depth registered to colour')
     arr, enc = _raw_array(msg, what)
     if enc == '32FC1':
-        out = arr.astype(np.float32, copy=True)
-    else:
-        out = arr.astype(np.float32) / 1000.0
-    out[out == 0] = np.nan
+        return arr
+    out = arr.astype(np.float32)
+    out /= 1000.0
     return out
 
 
@@ -165,3 +167,77 @@ def image_fields(arr: np.ndarray, encoding: str) -> dict[str, Any]:
         raise InputError(msg)
     return {'height': int(data.shape[0]), 'width': int(data.shape[1]), 'encoding': encoding,
             'is_bigendian': 0, 'step': int(step), 'data': data.tobytes()}
+
+
+# -- serialized (CDR) sensor_msgs/Image, for raw subscriptions ----------------------------------
+
+@dataclass
+class RawImage:
+    """A sensor_msgs/Image read straight from its CDR bytes; ``data`` is a view, not a copy.
+
+    Has the fields the converters above read (``height``, ``width``, ``encoding``,
+    ``is_bigendian``, ``step``, ``data``) plus ``stamp_ns`` and ``frame_id``.
+    """
+
+    stamp_ns: int
+    frame_id: str
+    height: int
+    width: int
+    encoding: str
+    is_bigendian: int
+    step: int
+    data: memoryview
+
+
+def image_from_cdr(buf: bytes | memoryview, what: str = 'image') -> RawImage:
+    """Parse a serialized ``sensor_msgs/msg/Image`` (plain CDR, either byte order) without copying its pixels.
+
+    rclpy's own deserialisation copies the pixel buffer into an ``array.array`` and builds the
+    message object on the executor thread; for 640x480 RGB-D that is most of a frame's receive cost.
+
+    Raises:
+        InputError: the bytes are not a complete CDR Image.
+    """
+    mv = memoryview(buf).cast('B')
+    n = len(mv)
+    if n < 4 or mv[0] != 0 or mv[1] not in (0, 1):
+        msg = f'{what}: not a plain-CDR serialized sensor_msgs/Image (encapsulation {bytes(mv[:4]).hex()})'
+        raise InputError(msg)
+    end = '<' if mv[1] == 1 else '>'
+    u32 = struct.Struct(end + 'I')
+    pos = 4  # CDR alignment counts from after the 4-byte encapsulation header
+
+    def need(k: int) -> None:
+        if pos + k > n:
+            raise InputError(f'{what}: serialized Image ends after {n} bytes; the message is truncated')
+
+    def uint32() -> int:
+        nonlocal pos
+        pos += (-(pos - 4)) % 4
+        need(4)
+        v = u32.unpack_from(mv, pos)[0]
+        pos += 4
+        return v
+
+    def string() -> str:
+        nonlocal pos
+        k = uint32()
+        need(k)
+        s = bytes(mv[pos:pos + k]).split(b'\0', 1)[0].decode('utf-8', 'replace')
+        pos += k
+        return s
+
+    sec = uint32()
+    sec = sec - (1 << 32) if sec >= 1 << 31 else sec  # int32
+    nanosec = uint32()
+    frame_id = string()
+    height, width = uint32(), uint32()
+    encoding = string()
+    need(1)
+    is_bigendian = mv[pos]
+    pos += 1
+    step = uint32()
+    size = uint32()
+    need(size)
+    return RawImage(stamp_ns=sec * 1_000_000_000 + nanosec, frame_id=frame_id, height=height, width=width,
+                    encoding=encoding, is_bigendian=is_bigendian, step=step, data=mv[pos:pos + size])
