@@ -3,6 +3,7 @@
     p2r-bench quality  --data .cache/bench --tiers A B C --report docs/benchmarks.md
     p2r-bench quality  --quick --data bags            # the plumbing check the tests run
     p2r-bench latency                                 # 640x480 RGB-D, node vs a bare rclpy subscriber
+    p2r-bench node-path                               # the node's per-frame receive and worker cost, no DDS
     p2r-bench throughput --data .cache/bench/tierA    # rescoring fps vs the decode-only floor
 """
 
@@ -48,6 +49,9 @@ def main(argv: list[str] | None = None) -> int:
     lat.add_argument('--cache', default='.cache/bench/latency')
     lat.add_argument('--seconds', type=float, default=4.0, help='publishing time per rate')
     lat.add_argument('--json', default=None)
+    npth = sub.add_parser('node-path', help="per-frame cost of the node's receive and worker path (no DDS)")
+    npth.add_argument('--cache', default='.cache/bench/latency')
+    npth.add_argument('--json', default=None)
     bk = sub.add_parser('backends', help='CPU speed of each tracker and matcher')
     bk.add_argument('--bag', default='bags/drawer-open-v3/rollout_000')
     rp = sub.add_parser('report', help='write docs/benchmarks.md from quality results saved with --json')
@@ -110,6 +114,14 @@ def main(argv: list[str] | None = None) -> int:
             tiers.update(json.loads(Path(path).read_text()))
         tiers = {k: tiers[k] for k in sorted(tiers)}
         print(f'report: {write_report(tiers, Path(args.out), args.command)}')
+        return 0
+    if args.cmd == 'node-path':
+        from p2r_ros.bench.latency import node_path
+
+        res = node_path(Path(args.cache))
+        print(json.dumps(res, indent=1))
+        if args.json:
+            Path(args.json).write_text(json.dumps(res, indent=1))
         return 0
     if args.cmd == 'latency':
         from p2r_ros.bench.latency import run

@@ -235,3 +235,80 @@ def run(cache: Path, *, rates: tuple[int, ...] = RATES, seconds: float = 4.0) ->
             'baseline': baseline, 'node': node,
             'rate_ratio': node['max_sustained_hz'] / max(1, baseline['max_sustained_hz']),
             'p99_over_baseline_ms_at_30hz': n30.get('p99_ms', float('nan')) - b30.get('p99_ms', float('nan'))}
+
+
+def node_path(cache: Path, repeats: int = 3) -> dict[str, Any]:
+    """Per-frame cost of the node's receive and worker path on the 640x480 RGB-D rollout, no DDS.
+
+    Times rclpy's deserialisation of the colour and depth messages against :func:`image_from_cdr`
+    on the same bytes, and the worker's convert-and-score (``RewardNode._to_frame`` + ``step``)
+    with Lucas-Kanade on a window around the points (the default) and on the whole frame.
+    """
+    from rclpy.serialization import deserialize_message, serialize_message
+    from sensor_msgs.msg import Image
+
+    from p2r_ros.config import scorer_config
+    from p2r_ros.core.demo import save_demo
+    from p2r_ros.core.episode import EpisodeScorer
+    from p2r_ros.core.track import LucasKanadeTracker, make_tracker
+    from p2r_ros.core.types import Frame
+    from p2r_ros.io import images
+    from p2r_ros.io.bag import read_frames
+    from p2r_ros.io.demo_source import load_demo
+
+    cache.mkdir(parents=True, exist_ok=True)
+    demo_bag, rollout_bag = ensure_frames(cache)
+    cfg = scorer_config()
+    demo = load_demo(demo_bag, cfg)
+    save_demo(demo, cache / 'latency_demo.npz')
+    frames = read_frames(rollout_bag)
+    K = frames[0].K
+
+    def serialized(arr: np.ndarray, enc: str) -> bytes:
+        f = images.image_fields(arr, enc)
+        return serialize_message(Image(height=f['height'], width=f['width'], encoding=enc, is_bigendian=0,
+                                       step=f['step'], data=f['data']))
+
+    raw = [(serialized(f.rgb, 'rgb8'), serialized(f.depth, '32FC1')) for f in frames]
+
+    def per_frame_ms(fn: Any) -> float:
+        best = float('inf')
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            for i, pair in enumerate(raw):
+                fn(i, pair)
+            best = min(best, (time.perf_counter() - t0) / len(raw))
+        return 1e3 * best
+
+    out: dict[str, Any] = {'frames': len(frames), 'image': '640x480 rgb8 + 32FC1', 'points': demo.num_points}
+    out['rclpy_deserialize_ms'] = per_frame_ms(lambda i, p: (deserialize_message(p[0], Image),
+                                                            deserialize_message(p[1], Image)))
+    out['image_from_cdr_ms'] = per_frame_ms(lambda i, p: (images.image_from_cdr(p[0]), images.image_from_cdr(p[1])))
+    parsed = [(images.image_from_cdr(c), images.image_from_cdr(d)) for c, d in raw]
+
+    class WholeFrameLK(LucasKanadeTracker):
+        def roi(self, points: np.ndarray, w: int, h: int) -> tuple[int, int, int, int]:
+            return 0, 0, w, h
+
+    for label, tracker in (('window', make_tracker(cfg)),
+                           ('whole_frame', WholeFrameLK(window_px=cfg.lk_window_px, levels=cfg.lk_levels,
+                                                        fb_threshold_px=cfg.lk_fb_threshold_px,
+                                                        use_agent_mask=cfg.agent_occlusion))):
+        scorer = EpisodeScorer(demo, cfg, tracker=tracker)
+
+        def to_frame(i: int) -> Frame:
+            c, d = parsed[i]
+            return Frame(rgb=images.color_to_rgb(c), depth=images.depth_to_metres(d), K=K, stamp_ns=i + 1).validated()
+
+        best = float('inf')
+        for _ in range(repeats):  # the start (matching) is left out: it is timed by `p2r-bench latency`
+            scorer.abort()
+            scorer.start(to_frame(0))
+            t0 = time.perf_counter()
+            for i in range(1, len(parsed)):
+                scorer.step(to_frame(i))
+            best = min(best, (time.perf_counter() - t0) / (len(parsed) - 1))
+        out[f'worker_ms_lk_{label}'] = 1e3 * best
+    out['deserialize_ratio'] = out['image_from_cdr_ms'] / out['rclpy_deserialize_ms']
+    out['worker_ratio_window_to_whole_frame'] = out['worker_ms_lk_window'] / out['worker_ms_lk_whole_frame']
+    return out
