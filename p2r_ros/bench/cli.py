@@ -38,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     q.add_argument('--tiers', nargs='+', default=['A', 'B', 'C'], choices=['A', 'B', 'C'])
     q.add_argument('--generate', action='store_true', help='record missing datasets first (p2r-sim dataset)')
     q.add_argument('--episodes', type=int, default=54)
-    q.add_argument('--demos', type=int, default=3)
+    q.add_argument('--demos', type=int, default=3, help='demos per task (recorded with --generate, and scored)')
     q.add_argument('--methods', nargs='+', default=None)
     q.add_argument('--workers', type=int, default=2)
     q.add_argument('--tasks', nargs='+', default=None, help='only these task folders')
@@ -87,7 +87,8 @@ def main(argv: list[str] | None = None) -> int:
                     return 2
                 _generate(data, key, args.episodes, args.demos)
             print(f'tier {key}: evaluating {d}', flush=True)
-            tiers[key] = evaluate_tier(d, methods=methods, workers=args.workers, tasks=args.tasks)
+            tiers[key] = evaluate_tier(d, methods=methods, workers=args.workers, tasks=args.tasks,
+                                       max_demos=args.demos)
             s = summarize(tiers[key])
             for m in methods:
                 a = s[m]['all']

@@ -180,15 +180,16 @@ def _mean_over_demos(results: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def evaluate_tier(dataset: str | Path, *, methods: tuple[str, ...] = DEFAULT_METHODS, workers: int = 2,
-                  tasks: list[str] | None = None, log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Evaluate every task folder of a dataset, ``workers`` tasks at a time."""
+                  tasks: list[str] | None = None, max_demos: int = 3,
+                  log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Evaluate every task folder of a dataset, ``workers`` tasks at a time, against up to ``max_demos`` demos."""
     dataset = Path(dataset)
     dirs = sorted(p for p in dataset.iterdir() if p.is_dir() and (not tasks or p.name in tasks))
     t0 = time.monotonic()
     results = []
     ctx = mp.get_context('spawn')
     with ctx.Pool(max(1, workers)) as pool:
-        jobs = [pool.apply_async(evaluate_task, (str(d), methods)) for d in dirs]
+        jobs = [pool.apply_async(evaluate_task, (str(d), methods, max_demos)) for d in dirs]
         for d, job in zip(dirs, jobs):
             res = job.get()
             results.append(res)
@@ -197,7 +198,7 @@ def evaluate_tier(dataset: str | Path, *, methods: tuple[str, ...] = DEFAULT_MET
     index = dataset / 'index.json'
     generation = json.loads(index.read_text()).get('generation_seconds') if index.is_file() else None
     return {'dataset': str(dataset), 'tasks': results, 'evaluation_seconds': time.monotonic() - t0,
-            'generation_seconds': generation, 'methods': list(methods)}
+            'generation_seconds': generation, 'methods': list(methods), 'max_demos': max_demos}
 
 
 def summarize(tier: dict[str, Any]) -> dict[str, dict[str, dict[str, float]]]:
