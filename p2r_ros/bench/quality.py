@@ -198,7 +198,8 @@ def evaluate_tier(dataset: str | Path, *, methods: tuple[str, ...] = DEFAULT_MET
     index = dataset / 'index.json'
     generation = json.loads(index.read_text()).get('generation_seconds') if index.is_file() else None
     return {'dataset': str(dataset), 'tasks': results, 'evaluation_seconds': time.monotonic() - t0,
-            'generation_seconds': generation, 'methods': list(methods), 'max_demos': max_demos}
+            'generation_seconds': generation, 'methods': list(methods), 'max_demos': max_demos,
+            'workers': max(1, workers)}
 
 
 def summarize(tier: dict[str, Any]) -> dict[str, dict[str, dict[str, float]]]:

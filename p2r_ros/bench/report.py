@@ -84,7 +84,8 @@ def write_report(tiers: dict[str, dict[str, Any]], out: Path, command: str) -> P
                   f'({sum(t["successes"] for t in tier["tasks"])} successes, '
                   f'{sum(t["hard"] for t in tier["tasks"])} hard near-misses), '
                   f'{tier["tasks"][0]["demos"] if tier["tasks"] else 0} demos per task. '
-                  + timing + f'{tier["evaluation_seconds"] / 60:.1f} min (2 worker processes, this 2-core machine).', '',
+                  + timing + f'{tier["evaluation_seconds"] / 60:.1f} min ({tier.get("workers", 2)} worker '
+                  f'process{"es" if tier.get("workers", 2) > 1 else ""}, this 2-core machine).', '',
                   'Mean over tasks, each the mean over the demos:', '']
         lines += method_table(tier)
         lines += ['', f'Per task ({key}):', '']
