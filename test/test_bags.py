@@ -206,3 +206,22 @@ def test_reward_bag_is_readable_by_both_readers(tmp_path):
         topics = {m.channel.topic for m in read_ros2_messages(str(_mcap_file(dest)))}
         assert {'/p2r/reward', '/p2r/episode_return'} <= topics
         assert ('/camera/color/image_raw' in topics) == copy
+
+
+def test_lk_window_tracks_like_the_whole_frame_and_crops_large_frames():
+    """The tracker's window is the whole 128x128 image of the bundled bags (tracks identical), and a
+    small region of a 640x480 frame."""
+    from p2r_ros.core.track import LucasKanadeTracker, track_sequence
+
+    class WholeFrame(LucasKanadeTracker):
+        def roi(self, points, w, h):
+            return 0, 0, w, h
+
+    frames = read_frames(BAGS / 'drawer-open-v3' / 'rollout_000')[:20]
+    ys, xs = np.mgrid[30:100:8j, 30:100:8j]
+    pts = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.float32)
+    a, va = track_sequence(LucasKanadeTracker(window_px=9, levels=2), frames, pts)
+    b, vb = track_sequence(WholeFrame(window_px=9, levels=2), frames, pts)
+    assert np.array_equal(a, b) and np.array_equal(va, vb)
+    x0, y0, x1, y1 = LucasKanadeTracker(window_px=9, levels=2).roi(np.array([[300.0, 200.0], [340.0, 230.0]]), 640, 480)
+    assert (x0 % 4, y0 % 4) == (0, 0) and x0 <= 300 - 68 and x1 >= 341 + 68 and (x1 - x0) * (y1 - y0) < 0.2 * 640 * 480

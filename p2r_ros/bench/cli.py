@@ -49,6 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     lat.add_argument('--cache', default='.cache/bench/latency')
     lat.add_argument('--seconds', type=float, default=4.0, help='publishing time per rate')
     lat.add_argument('--json', default=None)
+    lat.add_argument('--node-param', action='append', default=[], metavar='NAME:=VALUE',
+                     help='a parameter for the node, e.g. frame_queue_size:=2 (repeatable)')
     npth = sub.add_parser('node-path', help="per-frame cost of the node's receive and worker path (no DDS)")
     npth.add_argument('--cache', default='.cache/bench/latency')
     npth.add_argument('--json', default=None)
@@ -127,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == 'latency':
         from p2r_ros.bench.latency import run
 
-        res = run(Path(args.cache), seconds=args.seconds)
+        res = run(Path(args.cache), seconds=args.seconds, node_params=tuple(args.node_param))
         print(json.dumps(res, indent=1))
         if args.json:
             Path(args.json).write_text(json.dumps(res, indent=1))

@@ -173,12 +173,13 @@ def _latency(stamps: list[int], got: list[int]) -> dict[str, float]:
     return {'p50_ms': float(np.percentile(lat, 50)), 'p99_ms': float(np.percentile(lat, 99))} if k else {}
 
 
-def measure(subject: str, bench: Bench, demo_npz: Path, rates: tuple[int, ...], seconds: float) -> dict[str, Any]:
+def measure(subject: str, bench: Bench, demo_npz: Path, rates: tuple[int, ...], seconds: float,
+            node_params: tuple[str, ...] = ()) -> dict[str, Any]:
     remaps = [x for t in ('color/image_raw', 'depth/image_raw', 'color/camera_info')
               for x in ('-r', f'{t}:=/camera/{t}')]
     if subject == 'node':
         cmd = [sys.executable, '-m', 'p2r_ros.node', '--ros-args', '-p', f'demo_path:={demo_npz}',
-               '-p', 'use_agent_mask_topic:=false', *remaps]
+               '-p', 'use_agent_mask_topic:=false', *[x for p in node_params for x in ('-p', p)], *remaps]
     else:
         cmd = [sys.executable, '-c', 'from p2r_ros.bench.latency import echo_main; echo_main()', '--ros-args', *remaps]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -214,7 +215,9 @@ def measure(subject: str, bench: Bench, demo_npz: Path, rates: tuple[int, ...], 
     return out
 
 
-def run(cache: Path, *, rates: tuple[int, ...] = RATES, seconds: float = 4.0) -> dict[str, Any]:
+def run(cache: Path, *, rates: tuple[int, ...] = RATES, seconds: float = 4.0,
+        node_params: tuple[str, ...] = ()) -> dict[str, Any]:
+    """The sweep for both subjects; ``node_params``: extra ``name:=value`` parameters for the node."""
     from p2r_ros.config import scorer_config
     from p2r_ros.core.demo import save_demo
     from p2r_ros.io.bag import read_frames
@@ -227,11 +230,12 @@ def run(cache: Path, *, rates: tuple[int, ...] = RATES, seconds: float = 4.0) ->
     bench = Bench(frames)
     try:
         baseline = measure('bare_subscriber', bench, demo_npz, rates, seconds)
-        node = measure('node', bench, demo_npz, rates, seconds)
+        node = measure('node', bench, demo_npz, rates, seconds, node_params)
     finally:
         bench.close()
     b30, n30 = baseline['rates'][rates[0]], node['rates'][rates[0]]
     return {'image': '640x480 rgb8 + 32FC1 depth + camera_info', 'seconds_per_rate': seconds,
+            'node_params': list(node_params),
             'baseline': baseline, 'node': node,
             'rate_ratio': node['max_sustained_hz'] / max(1, baseline['max_sustained_hz']),
             'p99_over_baseline_ms_at_30hz': n30.get('p99_ms', float('nan')) - b30.get('p99_ms', float('nan'))}
