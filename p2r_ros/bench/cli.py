@@ -15,7 +15,7 @@ import sys
 import time
 from pathlib import Path
 
-from p2r_ros.cli.common import cli_errors
+from p2r_ros.cli.common import add_config_flags, cli_errors, configs_from
 
 
 def _generate(data: Path, tier: str, episodes: int, demos: int) -> None:
@@ -64,6 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     th.add_argument('--data', default='.cache/bench/tierA')
     th.add_argument('--max-bags', type=int, default=24)
     th.add_argument('--json', default=None)
+    add_config_flags(th)
     args = parser.parse_args(argv)
 
     if args.cmd == 'quality':
@@ -137,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     from p2r_ros.bench.throughput import run as run_tp
 
     t0 = time.time()
-    res = run_tp(Path(args.data), Path('.cache/bench'), max_bags=args.max_bags)
+    res = run_tp(Path(args.data), Path('.cache/bench'), max_bags=args.max_bags, config=configs_from(args)[0])
     res['seconds'] = time.time() - t0
     print(json.dumps(res, indent=1))
     if args.json:

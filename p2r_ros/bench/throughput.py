@@ -31,7 +31,7 @@ def _warm_worker(_: int) -> None:
     time.sleep(0.5)
 
 
-def rescoring(bags: list[Path], demo_npz: Path, workers: int) -> tuple[int, float, float]:
+def rescoring(bags: list[Path], demo_npz: Path, workers: int, config: Any = None) -> tuple[int, float, float]:
     """Score every bag against the demo with ``workers`` processes: ``(frames, seconds, start_s)``.
 
     With ``workers`` > 1 the pool is started and warmed first; ``start_s`` is that start-up (spawning
@@ -40,7 +40,8 @@ def rescoring(bags: list[Path], demo_npz: Path, workers: int) -> tuple[int, floa
     from p2r_ros.cli.rescore import run_local, worker_pool
     from p2r_ros.io.bag import BagTopics
 
-    jobs = [{'demo': str(demo_npz), 'config': config_to_dict(scorer_config()), 'topics': BagTopics().__dict__,
+    config = scorer_config() if config is None else config
+    jobs = [{'demo': str(demo_npz), 'config': config_to_dict(config), 'topics': BagTopics().__dict__,
              'tolerance_s': 0.02, 'write_bags': None, 'episode': b.name, 'path': str(b)} for b in bags]
     if workers <= 1:
         t0 = time.perf_counter()
@@ -55,22 +56,24 @@ def rescoring(bags: list[Path], demo_npz: Path, workers: int) -> tuple[int, floa
         return n, time.perf_counter() - t0, start_s
 
 
-def run(data: Path, out_dir: Path, *, max_bags: int = 24, repeats: int = 2) -> dict[str, Any]:
-    """Floor, 1 worker and 2 workers on up to ``max_bags`` rollouts of one task of ``data``."""
+def run(data: Path, out_dir: Path, *, max_bags: int = 24, repeats: int = 2, config: Any = None) -> dict[str, Any]:
+    """Floor, 1 worker and 2 workers on up to ``max_bags`` rollouts of one task of ``data``
+    (``config``: the ScorerConfig to rescore with; the defaults when None)."""
+    config = scorer_config() if config is None else config
     from p2r_ros.core.demo import save_demo
     from p2r_ros.io.demo_source import load_demo
 
     task = sorted(p for p in data.iterdir() if p.is_dir())[0]
     bags = sorted(task.glob('rollout_*'))[:max_bags]
     out_dir.mkdir(parents=True, exist_ok=True)
-    demo_npz = save_demo(load_demo(task / 'demo_00', scorer_config()), out_dir / 'throughput_demo.npz')
+    demo_npz = save_demo(load_demo(task / 'demo_00', config), out_dir / 'throughput_demo.npz')
     best: dict[str, float] = {}
     pool_start: list[float] = []
     frames = 0
     for _ in range(repeats):  # best of the repeats: the machine is shared and noisy
         for name, fn in (('decode_only', lambda: (*decode_only(bags), 0.0)),
-                         ('rescore_1_worker', lambda: rescoring(bags, demo_npz, 1)),
-                         ('rescore_2_workers', lambda: rescoring(bags, demo_npz, 2))):
+                         ('rescore_1_worker', lambda: rescoring(bags, demo_npz, 1, config)),
+                         ('rescore_2_workers', lambda: rescoring(bags, demo_npz, 2, config))):
             n, s, start_s = fn()
             frames = n
             best[name] = max(best.get(name, 0.0), n / s)
@@ -79,4 +82,4 @@ def run(data: Path, out_dir: Path, *, max_bags: int = 24, repeats: int = 2) -> d
     return {'task': task.name, 'bags': len(bags), 'frames': frames, 'fps': best,
             'ratio_1_worker_to_floor': best['rescore_1_worker'] / best['decode_only'],
             'scaling_2_workers': best['rescore_2_workers'] / best['rescore_1_worker'],
-            'pool_start_s': min(pool_start), 'image_size': None}
+            'pool_start_s': min(pool_start), 'image_size': None, 'config': config_to_dict(config)}
