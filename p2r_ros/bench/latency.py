@@ -252,7 +252,6 @@ def node_path(cache: Path, repeats: int = 3) -> dict[str, Any]:
     from sensor_msgs.msg import Image
 
     from p2r_ros.config import scorer_config
-    from p2r_ros.core.demo import save_demo
     from p2r_ros.core.episode import EpisodeScorer
     from p2r_ros.core.track import LucasKanadeTracker, make_tracker
     from p2r_ros.core.types import Frame
@@ -264,7 +263,6 @@ def node_path(cache: Path, repeats: int = 3) -> dict[str, Any]:
     demo_bag, rollout_bag = ensure_frames(cache)
     cfg = scorer_config()
     demo = load_demo(demo_bag, cfg)
-    save_demo(demo, cache / 'latency_demo.npz')
     frames = read_frames(rollout_bag)
     K = frames[0].K
 

@@ -74,12 +74,13 @@ def _read_clouds(path: Path) -> list[np.ndarray]:
 
 
 def load_episode(path: Path) -> Episode:
-    from p2r_ros.io.bag import read_frames, read_scalars
+    from p2r_ros.io.bag import BagFrameReader
     from p2r_ros.sim.dataset import read_summary
 
     summary = read_summary(path)
-    frames = read_frames(path)
-    env = dict(read_scalars(path, '/sim/reward'))
+    with BagFrameReader(path, scalar_topics=('/sim/reward',)) as reader:  # one pass for images and reward
+        frames = list(reader.frames())
+    env = dict(reader.scalars['/sim/reward'])
     first = min(env) if env else None
     rewards = np.array([env.get(f.stamp_ns, env[first] if first is not None else np.nan) for f in frames])
     return Episode(path.name, frames, rewards, bool(summary['success']), bool(summary.get('hard')),

@@ -22,13 +22,16 @@ def decode_only(bags: list[Path]) -> tuple[int, float]:
     return n, time.perf_counter() - t0
 
 
+_WARM_S = 0.5  # how long each warm-up task keeps its worker busy (left out of the start-up figure)
+
+
 def _warm_worker(_: int) -> None:
     """Import what a rescoring worker needs and stay busy briefly, so that every worker starts."""
     import p2r_ros.cli.rescore  # noqa: F401
     import p2r_ros.core.episode  # noqa: F401
     import p2r_ros.io.bag  # noqa: F401
 
-    time.sleep(0.5)
+    time.sleep(_WARM_S)
 
 
 def rescoring(bags: list[Path], demo_npz: Path, workers: int, config: Any = None) -> tuple[int, float, float]:
@@ -50,7 +53,7 @@ def rescoring(bags: list[Path], demo_npz: Path, workers: int, config: Any = None
     with worker_pool(workers) as pool:
         t0 = time.perf_counter()
         list(pool.map(_warm_worker, range(workers)))
-        start_s = time.perf_counter() - t0 - 0.5
+        start_s = time.perf_counter() - t0 - _WARM_S
         t0 = time.perf_counter()
         n = sum(r.get('frames', 0) for r in run_local(jobs, workers, pool=pool))
         return n, time.perf_counter() - t0, start_s
@@ -59,9 +62,10 @@ def rescoring(bags: list[Path], demo_npz: Path, workers: int, config: Any = None
 def run(data: Path, out_dir: Path, *, max_bags: int = 24, repeats: int = 2, config: Any = None) -> dict[str, Any]:
     """Floor, 1 worker and 2 workers on up to ``max_bags`` rollouts of one task of ``data``
     (``config``: the ScorerConfig to rescore with; the defaults when None)."""
-    config = scorer_config() if config is None else config
     from p2r_ros.core.demo import save_demo
     from p2r_ros.io.demo_source import load_demo
+
+    config = scorer_config() if config is None else config
 
     task = sorted(p for p in data.iterdir() if p.is_dir())[0]
     bags = sorted(task.glob('rollout_*'))[:max_bags]

@@ -8,10 +8,9 @@ forward-backward check; it runs on the CPU in well under a millisecond per frame
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any, Callable, Protocol
-
-import functools
 
 import cv2
 import numpy as np
@@ -281,13 +280,9 @@ def _centred(patches: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return a, np.sqrt((a * a).sum(axis=1))
 
 
-def _patch_ncc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``(n,)`` normalized cross-correlation of corresponding patches; 1 for two flat patches."""
-    return _ncc_centred(*_centred(a), b)
-
-
 def _ncc_centred(a: np.ndarray, na: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """:func:`_patch_ncc` with the first patches already :func:`_centred`."""
+    """``(n,)`` normalized cross-correlation of reference patches ``a`` (already :func:`_centred`, norms
+    ``na``) with patches ``b``; 1 for two flat patches."""
     b, nb = _centred(b)
     flat = (na < 1e-3) & (nb < 1e-3)
     ncc = (a * b).sum(axis=1) / np.maximum(na * nb, 1e-6)

@@ -346,27 +346,21 @@ def read_frames(path: str | Path, topics: BagTopics = BagTopics(), **kwargs: Any
         return list(reader.frames())
 
 
-def read_scalar_topics(path: str | Path, topics: Sequence[str]) -> dict[str, list[tuple[int, float]]]:
-    """``{topic: [(log time ns, value), ...]}`` of std_msgs Float32/Float64/Bool topics, in one pass
-    over the bag; an absent topic maps to []."""
+def read_scalars(path: str | Path, topic: str) -> list[tuple[int, float]]:
+    """``(log time ns, value)`` of a std_msgs Float32/Float64/Bool topic; [] when absent.
+
+    To read scalars beside the images, pass ``scalar_topics`` to :class:`BagFrameReader` instead.
+    """
     from rosbags.highlevel import AnyReader
 
-    out: dict[str, list[tuple[int, float]]] = {t: [] for t in topics}
     try:
         with AnyReader([Path(path)], default_typestore=typestore()) as reader:
-            conns = [c for c in reader.connections if c.topic in out]
-            for conn, log_ns, raw in reader.messages(connections=conns):
-                msg = reader.deserialize(raw, conn.msgtype)
-                out[conn.topic].append((int(log_ns), float(msg.data)))
+            conns = [c for c in reader.connections if c.topic == topic]
+            return [(int(log_ns), float(reader.deserialize(raw, conn.msgtype).data))
+                    for conn, log_ns, raw in reader.messages(connections=conns)]
     except Exception as err:
-        msg = f'bag {path}: cannot read {", ".join(topics)} ({type(err).__name__}: {err})'
+        msg = f'bag {path}: cannot read {topic} ({type(err).__name__}: {err})'
         raise BagError(msg) from err
-    return out
-
-
-def read_scalars(path: str | Path, topic: str) -> list[tuple[int, float]]:
-    """``(log time ns, value)`` of one std_msgs Float32/Float64/Bool topic; [] when absent."""
-    return read_scalar_topics(path, [topic])[topic]
 
 
 # -- writing -------------------------------------------------------------------------------------
