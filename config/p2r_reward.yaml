@@ -7,7 +7,7 @@ p2r_reward:
     # --- reward pipeline (also read by p2r-rescore / p2r-demo --config)
     grid_size: 32
     tracker: "lk"
-    matcher: "ncc"
+    matcher: "sift"
     alignment: "auto"
     reward: "goal_distance"
     point_dims: "auto"
@@ -22,6 +22,7 @@ p2r_reward:
     lk_fb_threshold_px: 1.0
     match_patch_px: 15
     match_search_px: 6
+    sift_upscale_px: 256
     ransac_threshold_m: 0.03
     ransac_threshold_px: 6.0
     min_depth_m: 0.05

@@ -81,13 +81,15 @@ SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec('grid_size', 32, 'Seeds an N x N grid of points on the first demo frame (the paper uses 20; 32 '
               'measured better at 128x128, docs/benchmarks.md).', low=2, high=100),
     ParamSpec('tracker', 'lk', 'Point tracker backend.', choices=TRACKERS),
-    ParamSpec('matcher', 'ncc', 'Demo-to-rollout correspondence backend.', choices=MATCHERS),
+    ParamSpec('matcher', 'sift', 'Demo-to-rollout correspondence backend (sift measured best across the '
+              'appearance gap, docs/benchmark_findings.md).', choices=MATCHERS),
     ParamSpec('alignment', 'auto', 'Rollout-to-demo alignment: auto picks similarity3d for 3-D points '
               'and translation2d for 2-D points.', choices=ALIGNMENTS),
     ParamSpec('reward', 'goal_distance', 'Reward formula: the paper\'s goal distance (eq. 1) or an '
               'ablation variant.', choices=REWARDS),
     ParamSpec('point_dims', 'auto', 'Point dimension: auto uses 3-D when both demo and rollout have '
-              'depth and intrinsics, else 2-D.', choices=POINT_DIMS),
+              'depth and intrinsics, else 2-D; 3d refuses frames without them; 2d never reads depth.',
+              choices=POINT_DIMS),
     ParamSpec('use_agent_mask', True, 'Drop demo points that lie on the agent mask in the first frame (the '
               'motion-onset heuristic applies with or without masks).'),
     ParamSpec('agent_occlusion', False, 'The LK tracker hides points on or near the agent mask and moves them '
@@ -108,6 +110,9 @@ SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
               high=101, unit='px'),
     ParamSpec('match_search_px', 6, 'Radius of the local refinement search of the ncc matcher.', low=0,
               high=200, unit='px'),
+    ParamSpec('sift_upscale_px', 256, 'The sift matcher upscales first frames smaller than this (longer side) '
+              'to it: more keypoints on small images, at a cost per episode start; 0 never upscales.',
+              low=0, high=4096, unit='px'),
     ParamSpec('ransac_threshold_m', 0.03, 'Inlier distance of the robust 3-D similarity fit.', low=1e-4,
               high=10.0, unit='m'),
     ParamSpec('ransac_threshold_px', 6.0, 'Inlier distance of the robust 2-D translation fit.', low=0.1,

@@ -255,9 +255,12 @@ class RewardNode(Node):
         depth = images.depth_to_metres(g.depth, 'depth/image_raw') if g.depth is not None else None
         mask = images.mask_to_bool(g.mask, 'agent_mask') if g.mask is not None else None
         if depth is not None and self._K is None:
-            msg = ('depth is on but no camera_info has been received on color/camera_info; publish '
-                   'camera_info, or set use_depth to false')
-            raise P2RError(msg)
+            if self.scorer_cfg.point_dims == '2d':
+                depth = None  # 2-D points do not use depth: no intrinsics needed
+            else:
+                msg = ('depth is on but no camera_info has been received on color/camera_info; publish '
+                       'camera_info, set point_dims to 2d, or set use_depth to false')
+                raise P2RError(msg)
         return Frame(rgb=rgb, depth=depth, K=self._K if depth is not None else None, agent_mask=mask,
                      stamp_ns=g.stamp_ns).validated()
 

@@ -73,6 +73,7 @@ def test_all_nan_depth(demo):
     f.depth[:] = np.nan
     with pytest.raises(InputError, match='no valid value'):
         EpisodeScorer(demo, scorer_config()).start(f)
+    assert EpisodeScorer(demo, scorer_config(point_dims='2d')).start(f).dims == 2  # 2-D does not read depth
     frames, _ = episode((30.0, 40.0), (80.0, 50.0), n=6)
     for fr in frames:
         fr.depth[:] = np.nan

@@ -144,6 +144,18 @@ def test_start_before_camera_info(harness, rollout):
     assert not r.success and 'no camera_info has been received on color/camera_info' in r.message
 
 
+def test_2d_starts_without_camera_info(demo_npz, rollout):
+    h = Harness(demo_npz, point_dims='2d')  # 2-D points do not lift with depth: no intrinsics needed
+    try:
+        h.send(rollout[0], info=False)
+        h.wait_frames(1)
+        r = h.call(h.start)
+        assert r.success and '2-D' in r.message, r.message
+        assert h.call(h.end).success
+    finally:
+        h.close()
+
+
 def test_wrong_colour_encoding(harness, rollout):
     harness.send(rollout[0], rgb_encoding='32FC1')
     harness.wait_frames(1)

@@ -16,6 +16,8 @@ torch only when chosen.
 
 from __future__ import annotations
 
+import hashlib
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any, Callable, Protocol
 
@@ -168,6 +170,25 @@ class SiftMatcher:
         self.upscale_below = upscale_below_px
         self._sift = cv2.SIFT_create()
 
+    #: Features of recent demo frames, by content: every episode scored against a demo (in the node,
+    #: or in a rescoring worker) detects only the rollout's frame. Shared by all instances of a process.
+    _demo_cache: OrderedDict[tuple, tuple[np.ndarray, np.ndarray | None, float]] = OrderedDict()
+    _demo_cache_size = 4
+
+    def _detect_demo(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, float]:
+        digest = hashlib.blake2b(np.ascontiguousarray(rgb).data, digest_size=16).digest()
+        key = (rgb.shape, self.upscale_below, digest)
+        cache = SiftMatcher._demo_cache
+        hit = cache.get(key)
+        if hit is None:
+            hit = self._detect(rgb)
+            cache[key] = hit
+            while len(cache) > self._demo_cache_size:
+                cache.popitem(last=False)
+        else:
+            cache.move_to_end(key)
+        return hit
+
     def _detect(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, float]:
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
         f = 1.0
@@ -180,7 +201,7 @@ class SiftMatcher:
 
     def match(self, demo_rgb, demo_points, rollout_rgb, *, demo_mask=None, rollout_mask=None):
         pts = _check_inputs(demo_rgb, demo_points, rollout_rgb)
-        xd, dd, _ = self._detect(demo_rgb)
+        xd, dd, _ = self._detect_demo(demo_rgb)
         xr, dr, _ = self._detect(rollout_rgb)
         conf = np.zeros(len(pts), np.float32)
         if dd is None or dr is None or len(xd) < 2 or len(xr) < 2:
@@ -237,7 +258,7 @@ def _make_ncc(config: Any) -> PointMatcher:
 
 
 def _make_sift(config: Any) -> PointMatcher:
-    return SiftMatcher()
+    return SiftMatcher(upscale_below_px=config.sift_upscale_px)
 
 
 def _make_dinov2(config: Any) -> PointMatcher:

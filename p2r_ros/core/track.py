@@ -8,9 +8,10 @@ forward-backward check; it runs on the CPU in well under a millisecond per frame
 
 from __future__ import annotations
 
+import contextlib
 import functools
 from dataclasses import dataclass
-from typing import Any, Callable, Protocol
+from typing import Any, Callable, Iterator, Protocol
 
 import cv2
 import numpy as np
@@ -75,6 +76,7 @@ def dilate_mask(mask: np.ndarray | None, pixels: int) -> np.ndarray | None:
 def propagate_hidden(
     prev: np.ndarray, new: np.ndarray, visible: np.ndarray, anchor: np.ndarray,
     velocity: np.ndarray | None = None, k: int = 6, sigma_px: float = 1.5,
+    anchor_d2: np.ndarray | None = None,
 ) -> np.ndarray:
     """Move hidden points with the motion of visible neighbours that moved like them.
 
@@ -87,6 +89,8 @@ def propagate_hidden(
         velocity: ``(n, 2)`` each point's displacement in the previous step, or None. Neighbours
             whose previous displacement differs from the hidden point's (a static background
             point next to a moving object) get little weight.
+        anchor_d2: ``(n, n)`` squared distances between the anchors (:func:`anchor_distances`), or
+            None to compute those needed here.
 
     Returns:
         ``(n, 2)``: ``new`` where visible, else ``prev`` plus the neighbours' weighted
@@ -102,7 +106,10 @@ def propagate_hidden(
         return out
     hid_idx = np.flatnonzero(hidden)
     disp = new[vis_idx] - prev[vis_idx]
-    d2 = ((anchor[hid_idx][:, None, :] - anchor[vis_idx][None, :, :]) ** 2).sum(-1)
+    if anchor_d2 is not None:
+        d2 = anchor_d2[hid_idx[:, None], vis_idx]
+    else:
+        d2 = ((anchor[hid_idx][:, None, :] - anchor[vis_idx][None, :, :]) ** 2).sum(-1)
     kk = min(k, len(vis_idx))
     nearest = np.argpartition(d2, kk - 1, axis=1)[:, :kk]
     weights = 1.0 / (np.take_along_axis(d2, nearest, axis=1) + 1.0)
@@ -112,6 +119,11 @@ def propagate_hidden(
     weights /= weights.sum(axis=1, keepdims=True)
     out[hid_idx] = prev[hid_idx] + (disp[nearest] * weights[..., None]).sum(axis=1)
     return out
+
+
+def anchor_distances(anchor: np.ndarray) -> np.ndarray:
+    """``(n, n)`` squared distances between ``(n, 2)`` points, as :func:`propagate_hidden` computes them."""
+    return ((anchor[:, None, :] - anchor[None, :, :]) ** 2).sum(-1)
 
 
 class LucasKanadeTracker:
@@ -151,12 +163,19 @@ class LucasKanadeTracker:
         self._anchor: np.ndarray | None = None
         self._ref: np.ndarray | None = None
         self._velocity: np.ndarray | None = None
+        self._anchor_d2: np.ndarray | None = None
+        self._gray: tuple[tuple[int, int, int, int], np.ndarray] | None = None  # last frame's window, gray
+
+    #: Up to this many points, the anchors' distances are computed once per episode (n^2 floats).
+    max_points_for_anchor_table = 1024
 
     def start(self, frame: Frame, points: np.ndarray) -> None:
         pts = np.asarray(points, dtype=np.float32).reshape(-1, 2)
         self._prev_rgb = frame.rgb
         self._points = pts.copy()
         self._anchor = pts.copy()
+        self._anchor_d2 = anchor_distances(pts) if len(pts) <= self.max_points_for_anchor_table else None
+        self._gray = None
         self._velocity = np.zeros_like(pts)
         ref = _patches(frame.rgb, pts, self.appearance_patch)
         # NCC of nearly flat patches is noise: check appearance only where there is texture.
@@ -199,12 +218,19 @@ class LucasKanadeTracker:
         # that window is converted to gray.
         x0, y0, x1, y1 = self.roi(prev, w, h)
         off = np.array([x0, y0], np.float32)
-        a, b = to_gray(prev_rgb[y0:y1, x0:x1]), to_gray(rgb[y0:y1, x0:x1])
-        p1, st1, _ = cv2.calcOpticalFlowPyrLK(
-            a, b, (prev - off).reshape(-1, 1, 2), None, winSize=self.window, maxLevel=self.levels,
-            criteria=self.criteria)
-        p0r, st2, _ = cv2.calcOpticalFlowPyrLK(
-            b, a, p1, None, winSize=self.window, maxLevel=self.levels, criteria=self.criteria)
+        window = (x0, y0, x1, y1)
+        if self._gray is not None and self._gray[0] == window:
+            a = self._gray[1]  # the previous frame's window, converted in the previous step
+        else:
+            a = to_gray(prev_rgb[y0:y1, x0:x1])
+        b = to_gray(rgb[y0:y1, x0:x1])
+        self._gray = (window, b)
+        with _single_threaded_cv2():
+            p1, st1, _ = cv2.calcOpticalFlowPyrLK(
+                a, b, (prev - off).reshape(-1, 1, 2), None, winSize=self.window, maxLevel=self.levels,
+                criteria=self.criteria)
+            p0r, st2, _ = cv2.calcOpticalFlowPyrLK(
+                b, a, p1, None, winSize=self.window, maxLevel=self.levels, criteria=self.criteria)
         new = p1.reshape(-1, 2) + off
         fb = np.sqrt(((p0r.reshape(-1, 2) + off - prev) ** 2).sum(axis=1))
         top = np.array([w - 1, h - 1], np.float32)
@@ -222,11 +248,27 @@ class LucasKanadeTracker:
             share = cv2.blur(mask.astype(np.float32), self.window)
             visible &= ~mask_at(mask, new) & (sample_image(share, new) < self.max_agent_share)
         new = np.where(np.isfinite(new), new, prev)
-        out = propagate_hidden(prev, new, visible, self._anchor, self._velocity).astype(np.float32)
+        out = propagate_hidden(prev, new, visible, self._anchor, self._velocity,
+                               anchor_d2=self._anchor_d2).astype(np.float32)
         np.minimum(np.maximum(out, 0.0, out=out), top, out=out)
         self._velocity = out - prev
         self._points = out
         return TrackStep(out.copy(), visible)
+
+
+@contextlib.contextmanager
+def _single_threaded_cv2() -> Iterator[None]:
+    """Run OpenCV calls inside on one thread: Lucas-Kanade splits its points over threads, which at
+    tens of points costs more than it gains (0.10 against 0.13 ms a call at 128x128 here)."""
+    n = cv2.getNumThreads()
+    if n == 1:
+        yield
+        return
+    cv2.setNumThreads(1)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(n)
 
 
 def sample_image(img: np.ndarray, points: np.ndarray) -> np.ndarray:

@@ -11,6 +11,7 @@ without it; a bag truncated part-way yields every frame that could be read, then
 from __future__ import annotations
 
 import hashlib
+import struct
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -101,6 +102,26 @@ def source_hash(path: str | Path) -> str:
             for chunk in iter(lambda: fh.read(1 << 20), b''):
                 h.update(chunk)
     return h.hexdigest()
+
+
+#: std_msgs scalar types read straight from their CDR bytes (struct format of the value; the value
+#: sits right after the 4-byte encapsulation header in all of them).
+_SCALAR_FORMATS = {'std_msgs/msg/Float32': 'f', 'std_msgs/msg/Float64': 'd', 'std_msgs/msg/Bool': '?',
+                   'std_msgs/msg/Int32': 'i', 'std_msgs/msg/Int64': 'q', 'std_msgs/msg/UInt8': 'B',
+                   'std_msgs/msg/Int8': 'b', 'std_msgs/msg/UInt32': 'I'}
+
+
+def scalar_from_cdr(raw: bytes | memoryview, msgtype: str) -> float | None:
+    """The ``data`` of a serialized std_msgs scalar message, or None for another type (then deserialize).
+
+    A general deserializer costs tens of microseconds a message; a rescoring pass reads a reward and a
+    success flag for every frame.
+    """
+    fmt = _SCALAR_FORMATS.get(msgtype)
+    if fmt is None or len(raw) < 4 + struct.calcsize(fmt):
+        return None
+    order = '<' if raw[1] & 1 else '>'  # encapsulation kind 0x0001 (CDR_LE) or 0x0000 (CDR_BE)
+    return float(struct.unpack_from(order + fmt, raw, 4)[0])
 
 
 def _stamp_ns(msg: Any, fallback: int) -> int:
@@ -205,6 +226,7 @@ class BagFrameReader:
         wanted += depth + mask + info + scalar
         roles = {c.id: role for role, conns in (('color', color), ('depth', depth), ('mask', mask), ('info', info),
                                                 ('scalar', scalar)) for c in conns}
+        cdr = isinstance(self._reader, StreamingMcap) or bool(getattr(self._reader, 'is2', False))  # ROS 2
         pending: deque[tuple[int, np.ndarray]] = deque()
         buffers: dict[str, deque[tuple[int, Any]]] = {'depth': deque(maxlen=64), 'mask': deque(maxlen=64)}
         latest = {'depth': -1, 'mask': -1}
@@ -239,6 +261,9 @@ class BagFrameReader:
         try:
             for conn, log_ns, raw in self._reader.messages(connections=wanted):
                 role = roles[conn.id]
+                if role == 'scalar' and cdr and (value := scalar_from_cdr(raw, conn.msgtype)) is not None:
+                    self.scalars[conn.topic].append((int(log_ns), value))
+                    continue
                 try:
                     msg = self._reader.deserialize(raw, conn.msgtype)
                 except Exception as err:
