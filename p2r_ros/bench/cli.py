@@ -15,7 +15,8 @@ import sys
 import time
 from pathlib import Path
 
-from p2r_ros.cli.common import add_config_flags, cli_errors, configs_from
+from p2r_ros.cli.common import add_config_flags, cli_errors, configs_from, parse_overrides
+from p2r_ros.config import scorer_config
 
 
 def _generate(data: Path, tier: str, episodes: int, demos: int) -> None:
@@ -45,6 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     q.add_argument('--report', default=None, help='write the Markdown report here')
     q.add_argument('--json', default=None, help='write raw results here')
     q.add_argument('--quick', action='store_true', help='treat --data as one dataset; P2R only; print AP per task')
+    q.add_argument('--set', action='append', default=[], metavar='NAME=VALUE', dest='overrides',
+                   help='a scorer parameter for every P2R method, under the method\'s own (repeatable)')
     lat = sub.add_parser('latency', help='live latency and sustained rate (640x480 RGB-D)')
     lat.add_argument('--cache', default='.cache/bench/latency')
     lat.add_argument('--seconds', type=float, default=4.0, help='publishing time per rate')
@@ -72,8 +75,11 @@ def main(argv: list[str] | None = None) -> int:
 
         methods = tuple(args.methods or DEFAULT_METHODS)
         data = Path(args.data)
+        overrides = parse_overrides(args.overrides)
+        scorer_config(overrides)  # refuse an unknown name or a bad value before any work
         if args.quick:
-            tier = evaluate_tier(data, methods=tuple(args.methods or ('p2r',)), workers=args.workers)
+            tier = evaluate_tier(data, methods=tuple(args.methods or ('p2r',)), workers=args.workers,
+                                 tasks=args.tasks, overrides=overrides)
             for t in tier['tasks']:
                 for m, v in t['methods'].items():
                     print(f'{t["task"]} {m}: AP {v["all"]["ap"]:.3f} spearman_episode '
@@ -91,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
                 _generate(data, key, args.episodes, args.demos)
             print(f'tier {key}: evaluating {d}', flush=True)
             tiers[key] = evaluate_tier(d, methods=methods, workers=args.workers, tasks=args.tasks,
-                                       max_demos=args.demos)
+                                       max_demos=args.demos, overrides=overrides)
             s = summarize(tiers[key])
             for m in methods:
                 a = s[m]['all']

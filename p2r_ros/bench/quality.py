@@ -107,9 +107,13 @@ def _oracle(demo: Episode, ep: Episode) -> np.ndarray:
 
 
 def evaluate_task(task_dir: str, methods: tuple[str, ...] = DEFAULT_METHODS,
-                  max_demos: int = 3) -> dict[str, Any]:
-    """Score every rollout of one task against each of its demos with each method."""
+                  max_demos: int = 3, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Score every rollout of one task against each of its demos with each method.
+
+    ``overrides``: scorer parameters applied to every P2R method under the method's own ones.
+    """
     task_dir = Path(task_dir)
+    common = overrides
     t0 = time.monotonic()
     complete = lambda pattern: sorted(p for p in task_dir.glob(pattern) if (p / 'metadata.yaml').is_file())  # noqa: E731
     demos = [load_episode(p) for p in complete('demo_*')[:max_demos]]
@@ -123,7 +127,7 @@ def evaluate_task(task_dir: str, methods: tuple[str, ...] = DEFAULT_METHODS,
             curves: list[np.ndarray] = []
             try:
                 if kind == 'p2r':
-                    cfg = scorer_config(overrides)
+                    cfg = scorer_config({**(common or {}), **overrides})
                     demo = prepare_demo(d.frames, cfg)
                     scorer = EpisodeScorer(demo, cfg)
                     for ep in rollouts:
@@ -182,16 +186,17 @@ def _mean_over_demos(results: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def evaluate_tier(dataset: str | Path, *, methods: tuple[str, ...] = DEFAULT_METHODS, workers: int = 2,
-                  tasks: list[str] | None = None, max_demos: int = 3,
+                  tasks: list[str] | None = None, max_demos: int = 3, overrides: dict[str, Any] | None = None,
                   log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Evaluate every task folder of a dataset, ``workers`` tasks at a time, against up to ``max_demos`` demos."""
+    """Evaluate every task folder of a dataset, ``workers`` tasks at a time, against up to ``max_demos`` demos
+    (``overrides``: see :func:`evaluate_task`)."""
     dataset = Path(dataset)
     dirs = sorted(p for p in dataset.iterdir() if p.is_dir() and (not tasks or p.name in tasks))
     t0 = time.monotonic()
     results = []
     ctx = mp.get_context('spawn')
     with ctx.Pool(max(1, workers)) as pool:
-        jobs = [pool.apply_async(evaluate_task, (str(d), methods, max_demos)) for d in dirs]
+        jobs = [pool.apply_async(evaluate_task, (str(d), methods, max_demos, overrides)) for d in dirs]
         for d, job in zip(dirs, jobs):
             res = job.get()
             results.append(res)
@@ -201,7 +206,7 @@ def evaluate_tier(dataset: str | Path, *, methods: tuple[str, ...] = DEFAULT_MET
     generation = json.loads(index.read_text()).get('generation_seconds') if index.is_file() else None
     return {'dataset': str(dataset), 'tasks': results, 'evaluation_seconds': time.monotonic() - t0,
             'generation_seconds': generation, 'methods': list(methods), 'max_demos': max_demos,
-            'workers': max(1, workers)}
+            'workers': max(1, workers), 'overrides': dict(overrides or {})}
 
 
 def summarize(tier: dict[str, Any]) -> dict[str, dict[str, dict[str, float]]]:

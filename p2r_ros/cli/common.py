@@ -41,15 +41,22 @@ def _parse_value(text: str) -> Any:
     return yaml.safe_load(text)
 
 
-def configs_from(args: argparse.Namespace) -> tuple[Any, Any]:
-    """(ScorerConfig, NodeConfig) from --config and --set."""
-    values = load_parameters_yaml(args.config) if getattr(args, 'config', None) else {}
-    for item in getattr(args, 'set', []) or []:
+def parse_overrides(items: list[str] | None) -> dict[str, Any]:
+    """``--set NAME=VALUE`` items as a dict (values read as YAML scalars)."""
+    values: dict[str, Any] = {}
+    for item in items or []:
         if '=' not in item:
             msg = f'--set takes NAME=VALUE, got {item!r}'
             raise P2RError(msg)
         k, v = item.split('=', 1)
         values[k.strip()] = _parse_value(v)
+    return values
+
+
+def configs_from(args: argparse.Namespace) -> tuple[Any, Any]:
+    """(ScorerConfig, NodeConfig) from --config and --set."""
+    values = load_parameters_yaml(args.config) if getattr(args, 'config', None) else {}
+    values.update(parse_overrides(getattr(args, 'set', None)))
     scorer, node = split_parameters(values)
     return scorer_config(scorer), node_config(node)
 

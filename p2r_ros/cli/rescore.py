@@ -14,13 +14,15 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
+import itertools
 import json
 import os
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 
@@ -41,9 +43,36 @@ def episode_names(bags: list[Path]) -> list[str]:
     return [str(b.resolve().relative_to(root)) for b in bags]
 
 
+#: Frames decoded before they are scored, a chunk at a time: scoring runs faster on a warm cache than
+#: interleaved with decoding (the rewards are the same).
+READ_CHUNK_FRAMES = 16
+
+
+def _in_chunks(frames: Iterable[Any], n: int) -> Iterator[Any]:
+    """The items of ``frames``, pulled ``n`` at a time."""
+    it = iter(frames)
+    while chunk := list(itertools.islice(it, n)):
+        yield from chunk
+
+
+@functools.lru_cache(maxsize=2)
+def _load_demo_file(path: str, mtime_ns: int, size: int) -> Any:
+    from p2r_ros.core.demo import load_demo_npz
+
+    return load_demo_npz(path)
+
+
+def _load_demo(path: str) -> Any:
+    """The prepared demo at ``path``, read once per worker process (and again when the file changes)."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        st = None  # missing: load_demo_npz says so in its own words
+    return _load_demo_file(path, st.st_mtime_ns if st else -1, st.st_size if st else -1)
+
+
 def score_episode(job: dict[str, Any]) -> dict[str, Any]:
     """Score one bag (runs in a worker process or a Ray task). Never raises for bad input."""
-    from p2r_ros.core.demo import load_demo_npz
     from p2r_ros.core.episode import EpisodeScorer
     from p2r_ros.io.bag import BagFrameReader, BagTopics, write_reward_bag
 
@@ -51,14 +80,14 @@ def score_episode(job: dict[str, Any]) -> dict[str, Any]:
     out: dict[str, Any] = {'episode': job['episode'], 'path': job['path'], 'problems': []}
     try:
         cfg = scorer_config(job['config'])
-        demo = load_demo_npz(job['demo'])
+        demo = _load_demo(job['demo'])
         scorer = EpisodeScorer(demo, cfg)
         rewards, stamps = [], []
         first_rgb = None
         with BagFrameReader(job['path'], BagTopics(**job['topics']), tolerance_s=job['tolerance_s'],
                             scalar_topics=SIM_TOPICS) as reader:
             try:
-                for frame in reader.frames():
+                for frame in _in_chunks(reader.frames(), READ_CHUNK_FRAMES):
                     if first_rgb is None:
                         first_rgb = frame.rgb
                         start = scorer.start(frame)
@@ -102,7 +131,14 @@ def worker_pool(workers: int) -> ProcessPoolExecutor:
     """A pool of ``workers`` fresh (spawned) processes for :func:`score_episode`."""
     import multiprocessing as mp
 
-    return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context('spawn'))
+    return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context('spawn'), initializer=_init_worker)
+
+
+def _init_worker() -> None:
+    """One OpenCV thread per worker process: the workers already share the cores between them."""
+    import cv2
+
+    cv2.setNumThreads(1)
 
 
 def run_local(jobs: list[dict[str, Any]], workers: int, *,
