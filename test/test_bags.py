@@ -79,6 +79,30 @@ def test_success_flag_at_the_end(bag):
         assert last
 
 
+@pytest.mark.parametrize('bag', ALL_BAGS[:3], ids=lambda p: f'{p.parent.name}/{p.name}')
+def test_scalars_read_in_the_frame_pass_equal_the_deserialised_ones(bag):
+    from p2r_ros.cli.rescore import SIM_TOPICS
+
+    with BagFrameReader(bag, scalar_topics=SIM_TOPICS) as r:
+        n = sum(1 for _ in r.frames())
+    assert n > 0
+    for topic in SIM_TOPICS:
+        assert r.scalars[topic] == read_scalars(bag, topic) and r.scalars[topic]
+
+
+@pytest.mark.parametrize('msgtype,value', [('std_msgs/msg/Float32', 0.25), ('std_msgs/msg/Float64', -1.5e-7),
+                                           ('std_msgs/msg/Bool', True), ('std_msgs/msg/Int32', -7)])
+@pytest.mark.parametrize('little_endian', [True, False])
+def test_scalar_from_cdr_matches_rosbags(msgtype, value, little_endian):
+    from p2r_ros.io.bag import scalar_from_cdr, typestore
+
+    ts = typestore()
+    raw = ts.serialize_cdr(ts.types[msgtype](data=value), msgtype, little_endian=little_endian)
+    assert scalar_from_cdr(raw, msgtype) == float(ts.deserialize_cdr(raw, msgtype).data) == float(value)
+    assert scalar_from_cdr(raw, 'std_msgs/msg/String') is None  # not a scalar: the caller deserialises
+    assert scalar_from_cdr(raw[:4], msgtype) is None  # too short: the caller deserialises (and reports)
+
+
 def test_frames_pair_depth_mask_and_intrinsics():
     frames = read_frames(BAGS / 'drawer-open-v3' / 'demo_00')
     f = frames[0]

@@ -27,3 +27,14 @@ def test_metrics():
     assert spearman(np.arange(5), np.arange(5) ** 2) == pytest.approx(1.0)
     gap = success_gap([np.ones(10), np.zeros(7)], np.array([True, False]))
     assert gap.shape == (50,) and np.all(gap > 0)
+
+
+def test_overrides_apply_under_each_methods_own():
+    import json
+
+    same = lambda a, b: json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)  # noqa: E731 (NaN == NaN)
+    task = str(BAGS / TASKS[0])
+    with_set = evaluate_task(task, ('p2r', 'p2r_ncc'), overrides={'point_dims': '2d', 'matcher': 'sift'})
+    assert same(with_set['methods']['p2r'], evaluate_task(task, ('p2r_2d',))['methods']['p2r_2d'])
+    # The method's own parameters win: p2r_ncc stays on ncc.
+    assert same(with_set['methods']['p2r_ncc'], evaluate_task(task, ('p2r_2d_ncc',))['methods']['p2r_2d_ncc'])

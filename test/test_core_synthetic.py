@@ -198,3 +198,21 @@ def test_frame_without_agent_mask_uses_heuristic(demo_frames):
 def test_render_helper_sanity():
     f = render((10.0, 10.0), None)
     assert f.rgb.shape == (H, W, 3) and f.depth.shape == (H, W)
+
+
+def test_sift_demo_features_are_cached_by_content(demo_frames):
+    from p2r_ros.core.match import SiftMatcher
+
+    SiftMatcher._demo_cache.clear()
+    frames, _ = demo_frames
+    demo_rgb, rollout_rgb = frames[0].rgb, frames[-1].rgb
+    pts = np.array([[40.0, 40.0], [60.0, 50.0]], np.float32)
+    first = SiftMatcher().match(demo_rgb, pts, rollout_rgb)
+    again = SiftMatcher().match(demo_rgb.copy(), pts, rollout_rgb)  # another instance, an equal image
+    assert len(SiftMatcher._demo_cache) == 1
+    np.testing.assert_array_equal(first.points, again.points)
+    np.testing.assert_array_equal(first.confidence, again.confidence)
+    other = demo_rgb.copy()
+    other[0, 0] ^= 1  # one pixel differs: not served from the cache
+    SiftMatcher().match(other, pts, rollout_rgb)
+    assert len(SiftMatcher._demo_cache) == 2
