@@ -185,6 +185,7 @@ class RewardNode(Node):
         try:
             demo = load_demo(Path(ncfg.demo_path), cfg, topics, tolerance_s=ncfg.sync_tolerance_s)
             scorer = EpisodeScorer(demo, cfg)
+            scorer.warm_up()  # the first episode start then matches at its usual speed
         except P2RError as err:
             with self._lock:
                 if generation == self._demo_generation:

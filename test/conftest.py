@@ -29,3 +29,12 @@ def bag_summary(path: Path) -> dict:
 def bags_dir() -> Path:
     assert BAGS.is_dir(), 'bags/ is missing; regenerate it with the command in bags/README.md'
     return BAGS
+
+
+@pytest.fixture(scope='session', autouse=True)
+def compiled_kernels() -> None:
+    """Compile the numba kernels once, before any test: on a fresh clone the first compile takes seconds,
+    and the nodes and CLIs that tests start in other processes then load them from the on-disk cache."""
+    from p2r_ros.core import kernels
+
+    kernels.warm_up()

@@ -47,6 +47,9 @@ def rescoring(bags: list[Path], demo_npz: Path, workers: int, config: Any = None
     jobs = [{'demo': str(demo_npz), 'config': config_to_dict(config), 'topics': BagTopics().__dict__,
              'tolerance_s': 0.02, 'write_bags': None, 'episode': b.name, 'path': str(b)} for b in bags]
     if workers <= 1:
+        from p2r_ros.core import kernels
+
+        kernels.warm_up()  # as each pool worker does when it starts
         t0 = time.perf_counter()
         n = sum(r.get('frames', 0) for r in run_local(jobs, 1))
         return n, time.perf_counter() - t0, 0.0

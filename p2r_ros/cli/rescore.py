@@ -135,10 +135,14 @@ def worker_pool(workers: int) -> ProcessPoolExecutor:
 
 
 def _init_worker() -> None:
-    """One OpenCV thread per worker process: the workers already share the cores between them."""
+    """One OpenCV thread per worker process (the workers already share the cores between them), and the
+    compiled kernels loaded before the first episode."""
     import cv2
 
+    from p2r_ros.core import kernels
+
     cv2.setNumThreads(1)
+    kernels.warm_up()
 
 
 def run_local(jobs: list[dict[str, Any]], workers: int, *,

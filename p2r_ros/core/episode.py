@@ -15,6 +15,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from p2r_ros.core.align import Alignment, fit_alignment, resolve_alignment
+from p2r_ros.core import kernels
 from p2r_ros.core.geometry import lift_points, valid_depth_fraction
 from p2r_ros.core.match import PointMatcher, make_matcher
 from p2r_ros.core.reward import episode_return, make_reward
@@ -58,6 +59,14 @@ class EpisodeScorer:
         self._tracker_given = tracker
         self._active = False
         self._reset()
+
+    def warm_up(self) -> None:
+        """Do ahead of the first episode what its start would otherwise wait for: compile (or load) the
+        per-frame kernels and let the matcher prepare the demo's first frame (its features, when it keeps any)."""
+        kernels.warm_up()
+        prepare = getattr(self.matcher, 'prepare_demo', None)
+        if prepare is not None:
+            prepare(self.demo.first_rgb)
 
     # -- state -----------------------------------------------------------------
     def _reset(self) -> None:
@@ -166,10 +175,9 @@ class EpisodeScorer:
         step = self._tracker.step(frame)
         self.points_2d, self.visible = step.points, step.visible
         if self._dims == 3:
+            # A point in a depth hole keeps its last valid 3-D position.
             x = lift_points(frame.depth, frame.K, step.points, min_depth=self.config.min_depth_m,
-                            max_depth=self.config.max_depth_m)
-            bad = ~np.isfinite(x).all(axis=1)
-            x[bad] = self._prev_3d[bad]  # hold the last valid 3-D position through depth holes
+                            max_depth=self.config.max_depth_m, hold=self._prev_3d)
             self._prev_3d = x
         else:
             x = step.points.astype(np.float64)

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import functools
-
 import numpy as np
+
+from p2r_ros.core import kernels
 
 
 def sample_depth(
@@ -30,39 +30,10 @@ def sample_depth(
     Returns:
         ``(n,) float64`` metres, NaN where the window has no valid depth.
     """
-    h, w = depth.shape
     pts = np.asarray(points, dtype=np.float64)
-    n = len(pts)
-    if n == 0:
+    if len(pts) == 0:
         return np.full(0, np.nan)
-    # A few whole-array operations per frame: this runs for every frame of every episode, and at
-    # tens of points numpy's per-call overhead, not the arithmetic, is what costs.
-    finite = np.isfinite(pts).all(axis=1)
-    top = (w - 1, h - 1)
-    centre = np.minimum(np.maximum(np.rint(np.where(finite[:, None], pts, 0.0)).astype(np.intp), 0), top)
-    uv = np.minimum(np.maximum(centre[:, None, :] + _window_offsets(radius), 0), top)
-    win = np.take(depth, uv[..., 1] * w + uv[..., 0]).astype(np.float64)
-    valid = (win > 0) & (win >= min_depth) & (win <= max_depth)  # False for NaN and inf too
-    counts = valid.sum(axis=1)
-    # 25th percentile of each window's valid values, interpolated linearly like np.percentile.
-    srt = np.sort(np.where(valid, win, _NO_DEPTH), axis=1)
-    last = np.maximum(counts - 1, 0)
-    pos = 0.25 * last
-    lo = pos.astype(np.intp)
-    rows = np.arange(n)
-    z = srt[rows, lo]
-    z = z + (srt[rows, np.minimum(lo + 1, last)] - z) * (pos - lo)
-    return np.where((counts > 0) & finite, z, np.nan)
-
-
-_NO_DEPTH = 1e30  # sorts after every valid depth; never read for a window with a valid value
-
-
-@functools.lru_cache(maxsize=8)
-def _window_offsets(radius: int) -> np.ndarray:
-    """``(1, (2r+1)^2, 2)`` ``(du, dv)`` offsets of a square window, row-major."""
-    offs = np.arange(-radius, radius + 1)
-    return np.stack([np.tile(offs, len(offs)), np.repeat(offs, len(offs))], axis=1)[None]
+    return kernels.sample_depth(np.asarray(depth), pts, float(min_depth), float(max_depth), int(radius))
 
 
 def unproject(points: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -89,10 +60,19 @@ def lift_points(
     *,
     min_depth: float,
     max_depth: float,
+    hold: np.ndarray | None = None,
 ) -> np.ndarray:
-    """``(n, 2)`` pixels to ``(n, 3)`` metres with :func:`sample_depth`; NaN rows where depth is missing."""
-    z = sample_depth(depth, points, min_depth=min_depth, max_depth=max_depth)
-    return unproject(np.asarray(points, dtype=np.float64), z, K)
+    """``(n, 2)`` pixels to ``(n, 3)`` metres with :func:`sample_depth` and :func:`unproject` (one compiled
+    loop); rows where depth is missing are NaN, or the rows of ``hold`` (``(n, 3)``) when given."""
+    pts = np.asarray(points)
+    if pts.dtype not in (np.float32, np.float64):
+        pts = pts.astype(np.float64)
+    keep = _NO_HOLD if hold is None else np.asarray(hold, dtype=np.float64)
+    return kernels.lift(np.asarray(depth), np.asarray(K, dtype=np.float64), pts, float(min_depth),
+                        float(max_depth), 2, keep)
+
+
+_NO_HOLD = np.zeros((0, 3))
 
 
 def valid_depth_fraction(depth: np.ndarray, *, min_depth: float, max_depth: float) -> float:

@@ -175,6 +175,10 @@ class SiftMatcher:
     _demo_cache: OrderedDict[tuple, tuple[np.ndarray, np.ndarray | None, float]] = OrderedDict()
     _demo_cache_size = 4
 
+    def prepare_demo(self, demo_rgb: np.ndarray) -> None:
+        """Detect the demo frame's features now (they are cached), not at the first episode start."""
+        self._detect_demo(demo_rgb)
+
     def _detect_demo(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, float]:
         digest = hashlib.blake2b(np.ascontiguousarray(rgb).data, digest_size=16).digest()
         key = (rgb.shape, self.upscale_below, digest)

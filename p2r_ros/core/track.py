@@ -8,14 +8,14 @@ forward-backward check; it runs on the CPU in well under a millisecond per frame
 
 from __future__ import annotations
 
-import contextlib
 import functools
 from dataclasses import dataclass
-from typing import Any, Callable, Iterator, Protocol
+from typing import Any, Callable, Protocol
 
 import cv2
 import numpy as np
 
+from p2r_ros.core import kernels
 from p2r_ros.core.types import Frame
 from p2r_ros.core.registry import make_backend
 from p2r_ros.errors import InputError
@@ -190,14 +190,8 @@ class LucasKanadeTracker:
         ``2**levels`` so that the crop's pyramid samples the same pixels as the full image's.
         """
         scale = 1 << self.levels
-        margin = (max(self.window) + 8) * scale
-        finite = points[np.isfinite(points).all(axis=1)]
-        if len(finite) == 0:
-            return 0, 0, w, h
-        lo = np.floor(finite.min(axis=0)).astype(int) - margin
-        hi = np.ceil(finite.max(axis=0)).astype(int) + margin + 1
-        x0, y0 = (max(0, int(v)) // scale * scale for v in lo)
-        return x0, y0, min(w, int(hi[0])), min(h, int(hi[1]))
+        return kernels.window(np.ascontiguousarray(points, np.float32), (max(self.window) + 8) * scale, scale,
+                              int(w), int(h))
 
     def step(self, frame: Frame) -> TrackStep:
         if self._prev_rgb is None or self._points is None or self._anchor is None:
@@ -225,23 +219,18 @@ class LucasKanadeTracker:
             a = to_gray(prev_rgb[y0:y1, x0:x1])
         b = to_gray(rgb[y0:y1, x0:x1])
         self._gray = (window, b)
-        with _single_threaded_cv2():
-            p1, st1, _ = cv2.calcOpticalFlowPyrLK(
-                a, b, (prev - off).reshape(-1, 1, 2), None, winSize=self.window, maxLevel=self.levels,
-                criteria=self.criteria)
-            p0r, st2, _ = cv2.calcOpticalFlowPyrLK(
-                b, a, p1, None, winSize=self.window, maxLevel=self.levels, criteria=self.criteria)
-        new = p1.reshape(-1, 2) + off
-        fb = np.sqrt(((p0r.reshape(-1, 2) + off - prev) ** 2).sum(axis=1))
-        top = np.array([w - 1, h - 1], np.float32)
-        inside = ((new >= 0) & (new <= top)).all(axis=1)  # False for NaN as well
-        visible = (st1 & st2).ravel().astype(bool) & (fb < self.fb_threshold) & inside
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(
+            a, b, (prev - off).reshape(-1, 1, 2), None, winSize=self.window, maxLevel=self.levels,
+            criteria=self.criteria)
+        p0r, st2, _ = cv2.calcOpticalFlowPyrLK(
+            b, a, p1, None, winSize=self.window, maxLevel=self.levels, criteria=self.criteria)
+        new, visible = kernels.lk_verdict(prev, p1, p0r, st1, st2, x0, y0, w, h, self.fb_threshold)
         # Drift check: a point dragged off its surface (by an object edge or the agent) no longer
         # looks like it did in the first frame.
         idx = np.flatnonzero(visible & self._textured)
         if idx.size:
-            ncc = _ncc_centred(self._ref[idx], self._ref_norm[idx], _patches(rgb, new[idx], self.appearance_patch))
-            visible[idx[ncc < self.appearance_threshold]] = False
+            kernels.hide_drifted(visible, idx, self._ref, self._ref_norm,
+                                 _patches(rgb, new[idx], self.appearance_patch), self.appearance_threshold)
         if self.use_agent_mask and frame.agent_mask is not None:
             # A point on the agent, or whose LK window is largely agent (it would be dragged), is hidden.
             mask = dilate_mask(frame.agent_mask, self.mask_dilate)
@@ -250,25 +239,10 @@ class LucasKanadeTracker:
         new = np.where(np.isfinite(new), new, prev)
         out = propagate_hidden(prev, new, visible, self._anchor, self._velocity,
                                anchor_d2=self._anchor_d2).astype(np.float32)
-        np.minimum(np.maximum(out, 0.0, out=out), top, out=out)
+        np.minimum(np.maximum(out, 0.0, out=out), np.array([w - 1, h - 1], np.float32), out=out)
         self._velocity = out - prev
         self._points = out
         return TrackStep(out.copy(), visible)
-
-
-@contextlib.contextmanager
-def _single_threaded_cv2() -> Iterator[None]:
-    """Run OpenCV calls inside on one thread: Lucas-Kanade splits its points over threads, which at
-    tens of points costs more than it gains (0.10 against 0.13 ms a call at 128x128 here)."""
-    n = cv2.getNumThreads()
-    if n == 1:
-        yield
-        return
-    cv2.setNumThreads(1)
-    try:
-        yield
-    finally:
-        cv2.setNumThreads(n)
 
 
 def sample_image(img: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -320,15 +294,6 @@ def _centred(patches: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     a = patches.reshape(len(patches), -1)
     a = a - a.mean(axis=1, keepdims=True)
     return a, np.sqrt((a * a).sum(axis=1))
-
-
-def _ncc_centred(a: np.ndarray, na: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``(n,)`` normalized cross-correlation of reference patches ``a`` (already :func:`_centred`, norms
-    ``na``) with patches ``b``; 1 for two flat patches."""
-    b, nb = _centred(b)
-    flat = (na < 1e-3) & (nb < 1e-3)
-    ncc = (a * b).sum(axis=1) / np.maximum(na * nb, 1e-6)
-    return np.where(flat, 1.0, ncc)
 
 
 def _make_lk(config: Any) -> PointTracker:

@@ -1,0 +1,98 @@
+"""The compiled per-frame kernels against plain numpy statements of the same computation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from p2r_ros.core import kernels
+from p2r_ros.core.geometry import lift_points, sample_depth, unproject
+
+
+def _depth_reference(depth, points, lo, hi, r=2):
+    h, w = depth.shape
+    out = np.full(len(points), np.nan)
+    for i, (u, v) in enumerate(points):
+        if not np.isfinite([u, v]).all():
+            continue
+        cu, cv = int(np.clip(np.rint(u), 0, w - 1)), int(np.clip(np.rint(v), 0, h - 1))
+        ys = np.clip(np.arange(cv - r, cv + r + 1), 0, h - 1)
+        xs = np.clip(np.arange(cu - r, cu + r + 1), 0, w - 1)
+        win = depth[np.ix_(ys, xs)].astype(np.float64).ravel()
+        ok = win[(win > 0) & (win >= lo) & (win <= hi)]
+        if ok.size:
+            out[i] = np.percentile(ok, 25)
+    return out
+
+
+@pytest.fixture
+def scene():
+    rng = np.random.default_rng(3)
+    depth = rng.uniform(0.3, 3.0, (40, 50)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.3] = np.nan
+    depth[rng.random(depth.shape) < 0.1] = 0.0
+    depth[:6, :6] = np.nan  # a hole wider than the window
+    pts = rng.uniform(-3, 53, (300, 2)).astype(np.float32)
+    pts[:3] = [[2, 2], [np.nan, 4], [1, np.inf]]
+    K = np.array([[55.0, 0, 24.5], [0, 57.0, 19.5], [0, 0, 1]])
+    return depth, pts, K
+
+
+def test_sample_depth_is_the_windowed_25th_percentile(scene):
+    depth, pts, _ = scene
+    got = sample_depth(depth, pts, min_depth=0.5, max_depth=2.5)
+    want = _depth_reference(depth, pts, 0.5, 2.5)
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+    assert np.isnan(got[:3]).all()
+
+
+def test_lift_is_unproject_of_sample_depth_and_holds_rows(scene):
+    depth, pts, K = scene
+    z = sample_depth(depth, pts, min_depth=0.05, max_depth=10.0)
+    want = unproject(pts.astype(np.float64), z, K)
+    got = lift_points(depth, K, pts, min_depth=0.05, max_depth=10.0)
+    np.testing.assert_array_equal(got, want)  # the same arithmetic, bit for bit
+    hold = np.arange(len(pts) * 3, dtype=np.float64).reshape(-1, 3)
+    held = lift_points(depth, K, pts, min_depth=0.05, max_depth=10.0, hold=hold)
+    bad = ~np.isfinite(want).all(axis=1)
+    assert bad.any()
+    np.testing.assert_array_equal(held[bad], hold[bad])
+    np.testing.assert_array_equal(held[~bad], want[~bad])
+
+
+def test_lk_verdict_and_window():
+    rng = np.random.default_rng(5)
+    n, w, h = 64, 90, 70
+    prev = rng.uniform(0, 80, (n, 2)).astype(np.float32)
+    p1 = (prev - [8, 4] + rng.normal(0, 3, (n, 2))).astype(np.float32).reshape(-1, 1, 2)
+    p0r = (prev - [8, 4] + rng.normal(0, 0.8, (n, 2))).astype(np.float32).reshape(-1, 1, 2)  # the way back
+    st1, st2 = (rng.random((n, 1)) > 0.1).astype(np.uint8), (rng.random((n, 1)) > 0.1).astype(np.uint8)
+    new, vis = kernels.lk_verdict(prev, p1, p0r, st1, st2, 8, 4, w, h, 1.0)
+    off = np.array([8, 4], np.float32)
+    want_new = p1.reshape(-1, 2) + off
+    fb = np.sqrt(((p0r.reshape(-1, 2) + off - prev) ** 2).sum(axis=1))
+    inside = ((want_new >= 0) & (want_new <= np.array([w - 1, h - 1], np.float32))).all(axis=1)
+    np.testing.assert_array_equal(new, want_new)
+    np.testing.assert_array_equal(vis, (st1 & st2).ravel().astype(bool) & (fb < 1.0) & inside)
+    assert 0 < vis.sum() < n
+    pts = np.array([[30.5, 20.2], [np.nan, 1.0], [45.9, 33.0]], np.float32)
+    assert kernels.window(pts, 10, 4, w, h) == (20, 8, 57, 44)  # corner on a multiple of 4
+    assert kernels.window(np.full((2, 2), np.nan, np.float32), 10, 4, w, h) == (0, 0, w, h)
+
+
+def test_hide_drifted_is_normalized_cross_correlation():
+    rng = np.random.default_rng(7)
+    ref = rng.normal(0, 20, (6, 5, 5)).astype(np.float32)
+    a = ref.reshape(6, -1) - ref.reshape(6, -1).mean(axis=1, keepdims=True)
+    na = np.sqrt((a * a).sum(axis=1))
+    patches = np.stack([ref[0] * 2 + 5, -ref[1], rng.normal(0, 20, (5, 5)), ref[3] + rng.normal(0, 4, (5, 5))])
+    patches = patches.astype(np.float32)
+    visible = np.ones(6, bool)
+    kernels.hide_drifted(visible, np.array([0, 1, 2, 3]), a, na, patches, 0.5)
+    # 0: same pattern (gain and offset), 1: inverted, 2: unrelated, 3: noisy copy; 4 and 5 not checked.
+    assert visible.tolist() == [True, False, False, True, True, True]
+    flat = np.zeros((1, 25), np.float32)
+    v = np.ones(1, bool)
+    kernels.hide_drifted(v, np.array([0]), flat, np.zeros(1, np.float32), np.full((1, 5, 5), 3.0, np.float32), 0.5)
+    assert v[0]  # two flat patches correlate 1
