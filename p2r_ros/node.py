@@ -28,6 +28,7 @@ from std_msgs.msg import Float32
 from std_srvs.srv import Trigger
 
 from p2r_ros.config import ALL_SPECS, NODE_PARAMETERS, SCORER_PARAMETERS, ParamSpec, node_config, scorer_config
+from p2r_ros.core import cvthreads
 from p2r_ros.core.episode import EpisodeScorer
 from p2r_ros.core.types import Frame
 from p2r_ros.errors import P2RError
@@ -451,6 +452,7 @@ def main(args: list[str] | None = None) -> None:
     # The executor thread (receiving images) and the worker (scoring) share the GIL; a shorter
     # switch interval than Python's 5 ms lets received images through sooner (docs/performance.md).
     sys.setswitchinterval(SWITCH_INTERVAL_S)
+    cvthreads.single_threaded()  # per-frame OpenCV calls are faster without its thread pool
     rclpy.init(args=args)
     node = None
     try:

@@ -66,6 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     th = sub.add_parser('throughput', help='offline rescoring fps vs the decode-only floor')
     th.add_argument('--data', default='.cache/bench/tierA')
     th.add_argument('--max-bags', type=int, default=24)
+    th.add_argument('--repeats', type=int, default=3, help='best of this many runs of each measurement')
     th.add_argument('--json', default=None)
     add_config_flags(th)
     args = parser.parse_args(argv)
@@ -144,7 +145,8 @@ def main(argv: list[str] | None = None) -> int:
     from p2r_ros.bench.throughput import run as run_tp
 
     t0 = time.time()
-    res = run_tp(Path(args.data), Path('.cache/bench'), max_bags=args.max_bags, config=configs_from(args)[0])
+    res = run_tp(Path(args.data), Path('.cache/bench'), max_bags=args.max_bags, repeats=args.repeats,
+                 config=configs_from(args)[0])
     res['seconds'] = time.time() - t0
     print(json.dumps(res, indent=1))
     if args.json:

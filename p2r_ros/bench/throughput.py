@@ -62,7 +62,7 @@ def rescoring(bags: list[Path], demo_npz: Path, workers: int, config: Any = None
         return n, time.perf_counter() - t0, start_s
 
 
-def run(data: Path, out_dir: Path, *, max_bags: int = 24, repeats: int = 2, config: Any = None) -> dict[str, Any]:
+def run(data: Path, out_dir: Path, *, max_bags: int = 24, repeats: int = 3, config: Any = None) -> dict[str, Any]:
     """Floor, 1 worker and 2 workers on up to ``max_bags`` rollouts of one task of ``data``
     (``config``: the ScorerConfig to rescore with; the defaults when None)."""
     from p2r_ros.core.demo import save_demo
@@ -89,4 +89,4 @@ def run(data: Path, out_dir: Path, *, max_bags: int = 24, repeats: int = 2, conf
     return {'task': task.name, 'bags': len(bags), 'frames': frames, 'fps': best,
             'ratio_1_worker_to_floor': best['rescore_1_worker'] / best['decode_only'],
             'scaling_2_workers': best['rescore_2_workers'] / best['rescore_1_worker'],
-            'pool_start_s': min(pool_start), 'image_size': None, 'config': config_to_dict(config)}
+            'pool_start_s': min(pool_start), 'repeats': repeats, 'config': config_to_dict(config)}

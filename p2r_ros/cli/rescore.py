@@ -76,6 +76,9 @@ def score_episode(job: dict[str, Any]) -> dict[str, Any]:
     from p2r_ros.core.episode import EpisodeScorer
     from p2r_ros.io.bag import BagFrameReader, BagTopics, write_reward_bag
 
+    from p2r_ros.core import cvthreads
+
+    cvthreads.single_threaded()  # in whichever process runs it: this one, a pool worker, a Ray worker
     t0 = time.monotonic()
     out: dict[str, Any] = {'episode': job['episode'], 'path': job['path'], 'problems': []}
     try:
@@ -135,13 +138,9 @@ def worker_pool(workers: int) -> ProcessPoolExecutor:
 
 
 def _init_worker() -> None:
-    """One OpenCV thread per worker process (the workers already share the cores between them), and the
-    compiled kernels loaded before the first episode."""
-    import cv2
-
+    """Load the compiled kernels before the worker's first episode."""
     from p2r_ros.core import kernels
 
-    cv2.setNumThreads(1)
     kernels.warm_up()
 
 

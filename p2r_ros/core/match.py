@@ -24,6 +24,7 @@ from typing import Any, Callable, Protocol
 import cv2
 import numpy as np
 
+from p2r_ros.core import cvthreads
 from p2r_ros.core.registry import make_backend
 from p2r_ros.errors import InputError
 
@@ -199,7 +200,8 @@ class SiftMatcher:
         if max(gray.shape) < self.upscale_below:
             f = self.upscale_below / max(gray.shape)
             gray = cv2.resize(gray, None, fx=f, fy=f, interpolation=cv2.INTER_CUBIC)
-        kps, desc = self._sift.detectAndCompute(gray, None)
+        with cvthreads.at_least():  # the one OpenCV call here that gains from threads
+            kps, desc = self._sift.detectAndCompute(gray, None)
         xy = np.array([k.pt for k in kps], dtype=np.float32).reshape(-1, 2) / f
         return xy, desc, f
 

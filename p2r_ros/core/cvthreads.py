@@ -1,0 +1,42 @@
+"""How many threads OpenCV uses in p2r processes.
+
+The per-frame calls (Lucas-Kanade on tens of points, colour conversion and patch sampling of small
+windows) lose more to OpenCV handing work to its thread pool than they gain from it: a frame's
+tracking step took 0.39-0.42 ms single-threaded against 0.51-0.62 ms with two threads on this
+2-core machine (docs/performance.md). SIFT detection at an episode start is the one call that gains
+from threads. So the entry points (the node, the CLIs, the benchmarks) call :func:`single_threaded`
+once, and the SIFT matcher raises the count for its detection with :func:`at_least`.
+
+Changing the count costs little on an idle machine and up to half a millisecond on a busy one, so it
+is done once per process and once per episode start, never per frame.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from typing import Iterator
+
+import cv2
+
+#: OpenCV's own thread count in this process before p2r changed it (the number of CPUs by default).
+DEFAULT_THREADS = max(1, cv2.getNumThreads())
+
+
+def single_threaded() -> None:
+    """Run OpenCV single-threaded in this process (idempotent and cheap when already so)."""
+    if cv2.getNumThreads() != 1:
+        cv2.setNumThreads(1)
+
+
+@contextlib.contextmanager
+def at_least(n: int = DEFAULT_THREADS) -> Iterator[None]:
+    """OpenCV calls inside use at least ``n`` threads; the previous count is restored after."""
+    before = cv2.getNumThreads()
+    if before >= n:
+        yield
+        return
+    cv2.setNumThreads(n)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(before)
