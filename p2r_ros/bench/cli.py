@@ -70,6 +70,9 @@ def main(argv: list[str] | None = None) -> int:
     th.add_argument('--json', default=None)
     add_config_flags(th)
     args = parser.parse_args(argv)
+    from p2r_ros.core import cvthreads
+
+    cvthreads.single_threaded()  # as the node and the CLIs run OpenCV
 
     if args.cmd == 'quality':
         from p2r_ros.bench.quality import DEFAULT_METHODS, evaluate_tier, summarize

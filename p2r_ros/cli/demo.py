@@ -53,9 +53,6 @@ def main(argv: list[str] | None = None) -> int:
     add_config_flags(prep)
     args = parser.parse_args(argv)
     cfg, ncfg = configs_from(args)
-    from p2r_ros.core import cvthreads
-
-    cvthreads.single_threaded()  # tracking the demo: per-frame OpenCV calls, faster without its pool
     frames, problems = read_demo_frames(args.demo, topics_from(args), tolerance_s=ncfg.sync_tolerance_s)
     for p in problems:
         print(f'p2r-demo: warning: {p}', file=sys.stderr)

@@ -1,11 +1,11 @@
 """How many threads OpenCV uses in p2r processes.
 
-The per-frame calls (Lucas-Kanade on tens of points, colour conversion and patch sampling of small
-windows) lose more to OpenCV handing work to its thread pool than they gain from it: a frame's
-tracking step took 0.39-0.42 ms single-threaded against 0.51-0.62 ms with two threads on this
-2-core machine (docs/performance.md). SIFT detection at an episode start is the one call that gains
-from threads. So the entry points (the node, the CLIs, the benchmarks) call :func:`single_threaded`
-once, and the SIFT matcher raises the count for its detection with :func:`at_least`.
+The per-frame calls of an episode (Lucas-Kanade on tens of points, colour conversion and patch
+sampling of small windows) lose more to OpenCV handing work to its thread pool than they gain from
+it (docs/performance.md). SIFT's detection at an episode start gains from threads, and so does
+tracking a demo's whole 1024-point grid. So the node, ``p2r-rescore`` (in each process that scores)
+and the benchmarks call :func:`single_threaded` once, the SIFT matcher raises the count for its
+detection with :func:`at_least`, and ``p2r-demo prepare`` keeps OpenCV's default.
 
 Changing the count costs little on an idle machine and up to half a millisecond on a busy one, so it
 is done once per process and once per episode start, never per frame.
