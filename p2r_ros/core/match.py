@@ -17,6 +17,7 @@ torch only when chosen.
 from __future__ import annotations
 
 import hashlib
+import threading
 from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any, Callable, Protocol
@@ -175,6 +176,7 @@ class SiftMatcher:
     #: or in a rescoring worker) detects only the rollout's frame. Shared by all instances of a process.
     _demo_cache: OrderedDict[tuple, tuple[np.ndarray, np.ndarray | None, float]] = OrderedDict()
     _demo_cache_size = 4
+    _demo_cache_lock = threading.Lock()  # the node prepares a new demo while its worker may be matching
 
     def prepare_demo(self, demo_rgb: np.ndarray) -> None:
         """Detect the demo frame's features now (they are cached), not at the first episode start."""
@@ -184,14 +186,16 @@ class SiftMatcher:
         digest = hashlib.blake2b(np.ascontiguousarray(rgb).data, digest_size=16).digest()
         key = (rgb.shape, self.upscale_below, digest)
         cache = SiftMatcher._demo_cache
-        hit = cache.get(key)
-        if hit is None:
-            hit = self._detect(rgb)
+        with self._demo_cache_lock:
+            hit = cache.get(key)
+            if hit is not None:
+                cache.move_to_end(key)
+                return hit
+        hit = self._detect(rgb)  # outside the lock: detection takes milliseconds
+        with self._demo_cache_lock:
             cache[key] = hit
             while len(cache) > self._demo_cache_size:
                 cache.popitem(last=False)
-        else:
-            cache.move_to_end(key)
         return hit
 
     def _detect(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, float]:
