@@ -22,6 +22,22 @@ def decode_only(bags: list[Path]) -> tuple[int, float]:
     return n, time.perf_counter() - t0
 
 
+def _decode_bag(path: str) -> int:
+    return decode_only([Path(path)])[0]
+
+
+def decode_parallel(bags: list[Path], workers: int) -> tuple[int, float]:
+    """The floor on ``workers`` processes (one bag a task, as rescoring submits them): what this machine
+    gives two processes doing the same work, the reference for rescoring's scaling."""
+    from p2r_ros.cli.rescore import worker_pool
+
+    with worker_pool(workers) as pool:
+        list(pool.map(_warm_worker, range(workers)))
+        t0 = time.perf_counter()
+        n = sum(pool.map(_decode_bag, [str(b) for b in bags]))
+        return n, time.perf_counter() - t0
+
+
 _WARM_S = 0.5  # how long each warm-up task keeps its worker busy (left out of the start-up figure)
 
 
@@ -63,7 +79,7 @@ def rescoring(bags: list[Path], demo_npz: Path, workers: int, config: Any = None
 
 
 def run(data: Path, out_dir: Path, *, max_bags: int = 24, repeats: int = 3, config: Any = None) -> dict[str, Any]:
-    """Floor, 1 worker and 2 workers on up to ``max_bags`` rollouts of one task of ``data``
+    """Floor (on 1 and 2 processes), rescoring on 1 and 2 workers, on up to ``max_bags`` rollouts of one task of ``data``
     (``config``: the ScorerConfig to rescore with; the defaults when None)."""
     from p2r_ros.core.demo import save_demo
     from p2r_ros.io.demo_source import load_demo
@@ -79,6 +95,7 @@ def run(data: Path, out_dir: Path, *, max_bags: int = 24, repeats: int = 3, conf
     frames = 0
     for _ in range(repeats):  # best of the repeats: the machine is shared and noisy
         for name, fn in (('decode_only', lambda: (*decode_only(bags), 0.0)),
+                         ('decode_only_2_workers', lambda: (*decode_parallel(bags, 2), 0.0)),
                          ('rescore_1_worker', lambda: rescoring(bags, demo_npz, 1, config)),
                          ('rescore_2_workers', lambda: rescoring(bags, demo_npz, 2, config))):
             n, s, start_s = fn()
@@ -89,4 +106,5 @@ def run(data: Path, out_dir: Path, *, max_bags: int = 24, repeats: int = 3, conf
     return {'task': task.name, 'bags': len(bags), 'frames': frames, 'fps': best,
             'ratio_1_worker_to_floor': best['rescore_1_worker'] / best['decode_only'],
             'scaling_2_workers': best['rescore_2_workers'] / best['rescore_1_worker'],
+            'floor_scaling_2_workers': best['decode_only_2_workers'] / best['decode_only'],
             'pool_start_s': min(pool_start), 'repeats': repeats, 'config': config_to_dict(config)}
