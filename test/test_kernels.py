@@ -96,3 +96,16 @@ def test_hide_drifted_is_normalized_cross_correlation():
     v = np.ones(1, bool)
     kernels.hide_drifted(v, np.array([0]), flat, np.zeros(1, np.float32), np.full((1, 5, 5), 3.0, np.float32), 0.5)
     assert v[0]  # two flat patches correlate 1
+
+
+def test_warm_up_compiles_what_the_pipeline_calls(scene):
+    depth, pts, K = scene
+    kernels.warm_up()
+    view = depth.copy()
+    view.flags.writeable = False  # as the node's zero-copy 32FC1 depth
+    before = len(kernels.lift.signatures), len(kernels.sample_depth.signatures)
+    for d in (depth, view):
+        lift_points(d, K, pts, min_depth=0.05, max_depth=10.0)
+        lift_points(d, K, pts.astype(np.float64), min_depth=0.05, max_depth=10.0, hold=np.zeros((len(pts), 3)))
+        sample_depth(d, pts, min_depth=0.05, max_depth=10.0)
+    assert (len(kernels.lift.signatures), len(kernels.sample_depth.signatures)) == before  # nothing compiled late

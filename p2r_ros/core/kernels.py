@@ -148,10 +148,13 @@ def warm_up() -> None:
     """Compile (or load from the on-disk cache) every kernel for the types the pipeline uses."""
     pts = np.array([[1.0, 1.0], [2.0, 2.0]], np.float32)
     depth = np.ones((4, 4), np.float32)
+    view = depth.copy()
+    view.flags.writeable = False  # the node's 32FC1 depth is a read-only view of the message: its own type
     K = np.eye(3)
-    sample_depth(depth, pts.astype(np.float64), 0.0, 10.0, 1)
-    lift(depth, K, pts, 0.0, 10.0, 1, np.zeros((0, 3)))
-    lift(depth, K, pts.astype(np.float64), 0.0, 10.0, 1, np.zeros((0, 3)))
+    for d in (depth, view):
+        sample_depth(d, pts.astype(np.float64), 0.0, 10.0, 1)
+        lift(d, K, pts, 0.0, 10.0, 1, np.zeros((0, 3)))
+        lift(d, K, pts.astype(np.float64), 0.0, 10.0, 1, np.zeros((0, 3)))
     window(pts, 4, 2, 4, 4)
     st = np.ones((2, 1), np.uint8)
     new, vis = lk_verdict(pts, pts.reshape(-1, 1, 2), pts.reshape(-1, 1, 2), st, st, 0, 0, 4, 4, 1.0)
