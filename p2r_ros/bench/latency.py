@@ -252,7 +252,6 @@ def node_path(cache: Path, repeats: int = 3) -> dict[str, Any]:
     from sensor_msgs.msg import Image
 
     from p2r_ros.config import scorer_config
-    from p2r_ros.core import cvthreads
     from p2r_ros.core.episode import EpisodeScorer
     from p2r_ros.core.track import LucasKanadeTracker, make_tracker
     from p2r_ros.core.types import Frame
@@ -260,7 +259,6 @@ def node_path(cache: Path, repeats: int = 3) -> dict[str, Any]:
     from p2r_ros.io.bag import read_frames
     from p2r_ros.io.demo_source import load_demo
 
-    cvthreads.single_threaded()  # as reward_node's main() sets it
     cache.mkdir(parents=True, exist_ok=True)
     demo_bag, rollout_bag = ensure_frames(cache)
     cfg = scorer_config()

@@ -73,10 +73,9 @@ def _load_demo(path: str) -> Any:
 
 def score_episode(job: dict[str, Any]) -> dict[str, Any]:
     """Score one bag (runs in a worker process or a Ray task). Never raises for bad input."""
+    from p2r_ros.core import cvthreads
     from p2r_ros.core.episode import EpisodeScorer
     from p2r_ros.io.bag import BagFrameReader, BagTopics, write_reward_bag
-
-    from p2r_ros.core import cvthreads
 
     cvthreads.single_threaded()  # in whichever process runs it: this one, a pool worker, a Ray worker
     t0 = time.monotonic()

@@ -6,6 +6,9 @@ import numpy as np
 
 from p2r_ros.core import kernels
 
+#: Radius of the depth window each point's depth is taken from (a 5x5 window).
+DEPTH_WINDOW_PX = 2
+
 
 def sample_depth(
     depth: np.ndarray,
@@ -13,7 +16,7 @@ def sample_depth(
     *,
     min_depth: float,
     max_depth: float,
-    radius: int = 2,
+    radius: int = DEPTH_WINDOW_PX,
 ) -> np.ndarray:
     """Depth at sub-pixel points, robust to NaN/zero holes and depth edges.
 
@@ -69,7 +72,7 @@ def lift_points(
         pts = pts.astype(np.float64)
     keep = _NO_HOLD if hold is None else np.asarray(hold, dtype=np.float64)
     return kernels.lift(np.asarray(depth), np.asarray(K, dtype=np.float64), pts, float(min_depth),
-                        float(max_depth), 2, keep)
+                        float(max_depth), DEPTH_WINDOW_PX, keep)
 
 
 _NO_HOLD = np.zeros((0, 3))
