@@ -57,6 +57,13 @@ def _raw_array(msg: Any, what: str) -> tuple[np.ndarray, str]:
     return arr, enc
 
 
+def label_image(msg: Any, what: str = 'label image') -> np.ndarray:
+    """sensor_msgs/Image 16UC1/mono16 or mono8/8UC1 holding integer labels to ``(H, W) uint16``."""
+    _require_encoding(msg, ('16UC1', 'mono16', 'mono8', '8UC1'), what, '16UC1 or mono8 labels', '')
+    arr, _ = _raw_array(msg, what)
+    return np.array(arr, np.uint16)
+
+
 def _require_encoding(msg: Any, allowed: tuple[str, ...], what: str, expected: str, hint: str) -> None:
     if str(msg.encoding) not in allowed:
         msg_ = f'{what} has encoding {msg.encoding!r}, expected {expected}' + (f'; {hint}' if hint else '')

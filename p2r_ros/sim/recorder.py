@@ -11,6 +11,13 @@ Topics (stamped with simulation time):
 ``/sim/reward`` Float32 and ``/sim/success`` Bool for every sim step, and
 ``/sim/object_points`` PointCloud2 (x, y, z float32, metres, camera optical frame) holding points
 on the task's movable objects from the simulator state, for the oracle.
+
+Ground truth for points (:mod:`p2r_ros.sim.truth` turns it into true tracks, visibility and
+correspondences): ``/sim/segmentation`` 16UC1, the MuJoCo body under each pixel plus one (0 where
+no geometry is hit), and ``/sim/body_poses`` PoseArray, the pose of every body in the world frame
+(index = body id), both with every frame; ``/tf_static`` TFMessage, the camera's optical frame in
+the world frame (``world`` -> ``<camera>_optical_frame``), once. The summary in the bag's metadata
+names the bodies and says which are the agent's, which the task can move, and which moved.
 """
 
 from __future__ import annotations
@@ -18,13 +25,15 @@ from __future__ import annotations
 import ctypes.util
 import json
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-SIM_VERSION = '1'
+SIM_VERSION = '2'
+#: A task body that moved by more than this (any point of its geometry, metres) moved in the episode.
+MOVED_BODY_M = 0.005
 
 
 def configure_gl() -> str:
@@ -203,7 +212,9 @@ class Camera:
     def _orient(self, img: np.ndarray) -> np.ndarray:
         return np.ascontiguousarray(img[::-1, ::-1]) if self.flip else img
 
-    def render(self, data: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def render(self, data: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``rgb (H, W, 3) uint8``, ``depth (H, W) float32`` m (NaN: no surface), ``agent mask (H, W) bool``
+        and ``body ids (H, W) uint16``: the body under each pixel plus one, 0 where no geometry is hit."""
         r = self.renderer
         r.update_scene(data, camera=self.name, scene_option=self.option)
         rgb = r.render().copy()
@@ -219,9 +230,18 @@ class Camera:
         is_geom = (types == int(self.mujoco.mjtObj.mjOBJ_GEOM)) & (ids >= 0)
         mask = np.zeros(ids.shape, bool)
         mask[is_geom] = self.agent_geoms[ids[is_geom]]
+        bodies = np.zeros(ids.shape, np.uint16)
+        bodies[is_geom] = self.model.geom_bodyid[ids[is_geom]] + 1
         far = float(self.model.vis.map.zfar * self.model.stat.extent)
         depth[~np.isfinite(depth) | (depth <= 0) | (depth >= 0.999 * far)] = np.nan  # no surface: no return
-        return self._orient(rgb), self._orient(depth), self._orient(mask)
+        return self._orient(rgb), self._orient(depth), self._orient(mask), self._orient(bodies)
+
+    def pose_in_world(self, data: Any) -> tuple[np.ndarray, np.ndarray]:
+        """``(3,)`` position and ``(3, 3)`` rotation of the (oriented) image's optical frame in the world:
+        ``world = R @ optical + position`` (the inverse of :meth:`to_camera_frame`)."""
+        R = data.cam_xmat[self.cam_id].reshape(3, 3)
+        axes = np.array([-1.0, 1.0, -1.0]) if self.flip else np.array([1.0, -1.0, -1.0])
+        return data.cam_xpos[self.cam_id].copy(), R * axes[None, :]
 
     def to_camera_frame(self, data: Any, world: np.ndarray) -> np.ndarray:
         """``(n, 3)`` world points to the optical frame of the (oriented) image, metres."""
@@ -288,13 +308,21 @@ def record_episode(spec: EpisodeSpec | dict[str, Any]) -> dict[str, Any]:
         c_rew = writer.add_connection('/sim/reward', 'std_msgs/msg/Float32', typestore=ts)
         c_succ = writer.add_connection('/sim/success', 'std_msgs/msg/Bool', typestore=ts)
         c_obj = writer.add_connection('/sim/object_points', 'sensor_msgs/msg/PointCloud2', typestore=ts)
+        c_seg = writer.add_connection('/sim/segmentation', 'sensor_msgs/msg/Image', typestore=ts)
+        c_poses = writer.add_connection('/sim/body_poses', 'geometry_msgs/msg/PoseArray', typestore=ts)
+        c_tf = writer.add_connection('/tf_static', 'tf2_msgs/msg/TFMessage', typestore=ts)
+        cam_pos, cam_rot = cam.pose_in_world(data)
+        writer.write(c_tf, t0, ts.serialize_cdr(_tf_message(ts, t0, 'world', frame_id, cam_pos, cam_rot),
+                                                'tf2_msgs/msg/TFMessage'))
+        body_start = np.array(data.xpos), np.array(data.xmat).reshape(-1, 3, 3)
+        body_motion = np.zeros(model.nbody)
 
         def write_frame(step: int) -> None:
             stamp = t0 + step * dt_ns
-            rgb, depth, mask = cam.render(data)
+            rgb, depth, mask, bodies = cam.render(data)
             header = make_header(ts, stamp, frame_id)
             for conn, arr, enc in ((c_rgb, rgb, 'rgb8'), (c_depth, depth, spec.depth_encoding),
-                                   (c_mask, mask, 'mono8')):
+                                   (c_mask, mask, 'mono8'), (c_seg, bodies, '16UC1')):
                 msg = make_image_msg(ts, arr, enc, stamp, frame_id)
                 writer.write(conn, stamp, ts.serialize_cdr(msg, msg.__msgtype__))
             K = cam.K
@@ -315,6 +343,9 @@ def record_episode(spec: EpisodeSpec | dict[str, Any]) -> dict[str, Any]:
                 is_bigendian=False, point_step=12, row_step=12 * len(pts),
                 data=np.frombuffer(pts.tobytes(), np.uint8), is_dense=True)
             writer.write(c_obj, stamp, ts.serialize_cdr(cloud, 'sensor_msgs/msg/PointCloud2'))
+            writer.write(c_poses, stamp, ts.serialize_cdr(_pose_array(ts, make_header(ts, stamp, 'world'), data),
+                                                          'geometry_msgs/msg/PoseArray'))
+            body_motion[:] = np.maximum(body_motion, _body_displacement(model, data, *body_start))
 
         write_frame(0)
         frames += 1
@@ -345,12 +376,62 @@ def record_episode(spec: EpisodeSpec | dict[str, Any]) -> dict[str, Any]:
             'env_return': float(np.mean(rewards)), 'frames': frames, 'sim_version': SIM_VERSION,
             'hard': spec.mode in ('offset_target', 'stop_short', 'wrong_way'),
             'fovy': spec.fovy, 'aim_at_object': spec.aim_at_object,
+            'bodies': [model.body(b).name for b in range(model.nbody)],
+            'agent_bodies': sorted(int(b) for b in agent), 'task_bodies': [int(b) for b in objects],
+            'moved_bodies': [int(b) for b in objects if body_motion[b] > MOVED_BODY_M],
+            'body_motion_m': {str(b): round(float(body_motion[b]), 5) for b in objects},
         }
         writer.set_custom_data('p2r_sim', json.dumps(summary))
     cam.close()
     env.close()
     summary['path'] = str(out)
     return summary
+
+
+def _pose_array(ts: Any, header: Any, data: Any) -> Any:
+    """Every body's pose in the world frame (index = body id; MuJoCo quaternions are w, x, y, z)."""
+    T = ts.types
+    Pose, Point, Quat = T['geometry_msgs/msg/Pose'], T['geometry_msgs/msg/Point'], T['geometry_msgs/msg/Quaternion']
+    poses = [Pose(position=Point(x=float(p[0]), y=float(p[1]), z=float(p[2])),
+                  orientation=Quat(x=float(q[1]), y=float(q[2]), z=float(q[3]), w=float(q[0])))
+             for p, q in zip(data.xpos, data.xquat)]
+    return T['geometry_msgs/msg/PoseArray'](header=header, poses=poses)
+
+
+def _tf_message(ts: Any, stamp_ns: int, parent: str, child: str, position: np.ndarray, rotation: np.ndarray) -> Any:
+    """A tf2_msgs/TFMessage with one transform: ``child`` in ``parent`` (``parent = R @ child + t``)."""
+    import mujoco
+
+    from p2r_ros.io.bag import make_header
+
+    T = ts.types
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(rotation, np.float64).ravel())
+    tf = T['geometry_msgs/msg/Transform'](
+        translation=T['geometry_msgs/msg/Vector3'](x=float(position[0]), y=float(position[1]), z=float(position[2])),
+        rotation=T['geometry_msgs/msg/Quaternion'](x=float(q[1]), y=float(q[2]), z=float(q[3]), w=float(q[0])))
+    stamped = T['geometry_msgs/msg/TransformStamped'](header=make_header(ts, stamp_ns, parent), child_frame_id=child,
+                                                      transform=tf)
+    return T['tf2_msgs/msg/TFMessage'](transforms=[stamped])
+
+
+def _body_displacement(model: Any, data: Any, pos0: np.ndarray, rot0: np.ndarray) -> np.ndarray:
+    """``(nbody,)`` metres: the largest displacement of a corner of each body's geometry box since
+    the poses ``pos0 (nbody, 3)``, ``rot0 (nbody, 3, 3)``."""
+    corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float64)
+    out = np.zeros(model.nbody)
+    rot = np.array(data.xmat).reshape(-1, 3, 3)
+    for b in range(model.nbody):
+        g0, n = int(model.body_geomadr[b]), int(model.body_geomnum[b])
+        if n == 0:
+            continue
+        # corners of a cube around each geom's bounding sphere, in the body frame
+        local = (model.geom_pos[g0:g0 + n, None, :]
+                 + corners[None] * model.geom_rbound[g0:g0 + n, None, None]).reshape(-1, 3)
+        now = local @ rot[b].T + data.xpos[b]
+        then = local @ rot0[b].T + pos0[b]
+        out[b] = float(np.linalg.norm(now - then, axis=1).max())
+    return out
 
 
 def _expert_success_step(spec: EpisodeSpec) -> int:
@@ -368,7 +449,3 @@ def _expert_success_step(spec: EpisodeSpec) -> int:
         return spec.max_steps
     finally:
         env.close()
-
-
-def spec_dict(spec: EpisodeSpec) -> dict[str, Any]:
-    return asdict(spec)
