@@ -2,6 +2,7 @@
 
     p2r-bench quality  --data .cache/bench --tiers A B C --report docs/benchmarks.md
     p2r-bench quality  --quick --data bags            # the plumbing check the tests run
+    p2r-bench points   --data .cache/bench --tiers A D   # points, tracks, matches against the sim's truth
     p2r-bench latency                                 # 640x480 RGB-D, node vs a bare rclpy subscriber
     p2r-bench node-path                               # the node's per-frame receive and worker cost, no DDS
     p2r-bench throughput --data .cache/bench/tierA    # rescoring fps vs the decode-only floor
@@ -19,10 +20,20 @@ from p2r_ros.cli.common import add_config_flags, cli_errors, configs_from, parse
 from p2r_ros.config import scorer_config
 
 
+#: The benchmark tiers and how `p2r-sim dataset` records each (docs/benchmarks.md).
+TIER_FLAGS = {
+    'A': [],                                       # the stock corner3 view at 128 px
+    'B': ['--rollout-camera', 'corner2'],          # rollouts seen from another camera
+    'C': ['--appearance-gap'],                     # the objects' appearance changed
+    'D': ['--aim-at-object', '--size', '256'],     # corner3 aimed at the task object, 256 px (a workcell's view)
+}
+TIERS = tuple(TIER_FLAGS)
+
+
 def _generate(data: Path, tier: str, episodes: int, demos: int) -> None:
     from p2r_ros.cli.sim import main as sim_main
 
-    extra = {'A': [], 'B': ['--rollout-camera', 'corner2'], 'C': ['--appearance-gap']}[tier]
+    extra = TIER_FLAGS[tier]
     rc = sim_main(['dataset', '--episodes', str(episodes), '--demos', str(demos), '--stride', '2',
                    '--out', str(data / f'tier{tier}'), '--workers', '2', *extra])
     if rc:
@@ -36,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest='cmd', required=True)
     q = sub.add_parser('quality', help='reward quality against the simulator (docs/benchmarks.md)')
     q.add_argument('--data', default='.cache/bench', help='folder of tierA/ tierB/ tierC/ datasets')
-    q.add_argument('--tiers', nargs='+', default=['A', 'B', 'C'], choices=['A', 'B', 'C'])
+    q.add_argument('--tiers', nargs='+', default=['A', 'B', 'C', 'D'], choices=TIERS)
     q.add_argument('--generate', action='store_true', help='record missing datasets first (p2r-sim dataset)')
     q.add_argument('--episodes', type=int, default=54)
     q.add_argument('--demos', type=int, default=3, help='demos per task (recorded with --generate, and scored)')
@@ -48,6 +59,18 @@ def main(argv: list[str] | None = None) -> int:
     q.add_argument('--quick', action='store_true', help='treat --data as one dataset; P2R only; print AP per task')
     q.add_argument('--set', action='append', default=[], metavar='NAME=VALUE', dest='overrides',
                    help='a scorer parameter for every P2R method, under the method\'s own (repeatable)')
+    pt = sub.add_parser('points', help='selection, tracking and matching against the sim\'s ground truth')
+    pt.add_argument('--data', default='.cache/bench', help='folder of tier datasets (tierA/, tierD/, ...)')
+    pt.add_argument('--tiers', nargs='+', default=['A', 'D'], choices=TIERS)
+    pt.add_argument('--quick', action='store_true', help='treat --data as one dataset (e.g. bags)')
+    pt.add_argument('--demos', type=int, default=3, help='demos per task')
+    pt.add_argument('--rollouts', type=int, default=None, help='only the first N rollouts of a task')
+    pt.add_argument('--workers', type=int, default=2)
+    pt.add_argument('--tasks', nargs='+', default=None, help='only these task folders')
+    pt.add_argument('--json', default=None, help='write raw results here')
+    pt.add_argument('--markdown', default=None, help='write the tables here')
+    pt.add_argument('--set', action='append', default=[], metavar='NAME=VALUE', dest='overrides',
+                    help='a scorer parameter (repeatable)')
     lat = sub.add_parser('latency', help='live latency and sustained rate (640x480 RGB-D)')
     lat.add_argument('--cache', default='.cache/bench/latency')
     lat.add_argument('--seconds', type=float, default=4.0, help='publishing time per rate')
@@ -114,6 +137,29 @@ def main(argv: list[str] | None = None) -> int:
             cmd = 'p2r-bench quality --data {} --tiers {} --generate --report {}'.format(
                 args.data, ' '.join(args.tiers), args.report)
             print(f'report: {write_report(tiers, Path(args.report), cmd)}')
+        return 0
+    if args.cmd == 'points':
+        from p2r_ros.bench import points
+
+        overrides = parse_overrides(args.overrides)
+        scorer_config(overrides)
+        sets = {'': Path(args.data)} if args.quick else {k: Path(args.data) / f'tier{k}' for k in args.tiers}
+        results, tables = {}, []
+        for key, d in sets.items():
+            if not d.is_dir():
+                print(f'p2r-bench: {d} is missing; record it with `p2r-bench quality --tiers {key} --generate`',
+                      file=sys.stderr)
+                return 2
+            print(f'points: evaluating {d}', flush=True)
+            results[key or str(d)] = res = points.evaluate_tier(
+                d, workers=args.workers, tasks=args.tasks, max_demos=args.demos, max_rollouts=args.rollouts,
+                overrides=overrides)
+            tables.append(points.format_table(points.summarize(res), f'tier {key}' if key else str(d)))
+            print(tables[-1], flush=True)
+        if args.json:
+            Path(args.json).write_text(json.dumps(results, indent=1))
+        if args.markdown:
+            Path(args.markdown).write_text('\n'.join(tables))
         return 0
     if args.cmd == 'backends':
         from p2r_ros.bench.backends import run as run_bk

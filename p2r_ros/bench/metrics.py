@@ -54,3 +54,55 @@ def success_gap(curves: list[np.ndarray], success: np.ndarray, n: int = 50) -> n
     r = np.stack([resample(c, n) for c in curves])
     scale = float(np.nanstd(r)) or 1.0
     return (np.nanmean(r[success], axis=0) - np.nanmean(r[~success], axis=0)) / scale
+
+
+#: TAP-Vid's distance thresholds, pixels at 256x256 (Doersch et al. 2022).
+TAPVID_THRESHOLDS_PX = (1, 2, 4, 8, 16)
+TAPVID_SIZE = 256
+
+
+def tapvid_metrics(pred: np.ndarray, pred_visible: np.ndarray, true: np.ndarray, true_visible: np.ndarray,
+                   size: tuple[int, int]) -> dict[str, float]:
+    """TAP-Vid's point-tracking metrics of one video, queried on its first frame.
+
+    Coordinates are scaled from ``size`` ``(height, width)`` to 256x256 first; the query frame (0)
+    is not evaluated, nor are points that are not visible in it.
+
+    Args:
+        pred: ``(T, n, 2)`` predicted pixels; pred_visible: ``(T, n) bool``.
+        true: ``(T, n, 2)`` true pixels (NaN allowed where not visible); true_visible: ``(T, n) bool``.
+
+    Returns:
+        ``delta_avg`` (the share of visible points within each threshold, averaged over the thresholds),
+        ``occlusion_accuracy`` (the share of points whose visibility is predicted right),
+        ``average_jaccard`` (TP / (TP + FP + FN) at each threshold, averaged), and ``points``, the
+        number of points evaluated. NaN metrics when there is nothing to evaluate.
+    """
+    pred = np.asarray(pred, np.float64)
+    true = np.asarray(true, np.float64)
+    tv = np.asarray(true_visible, bool)
+    pv = np.asarray(pred_visible, bool)
+    queried = tv[0]
+    out = {'delta_avg': float('nan'), 'occlusion_accuracy': float('nan'), 'average_jaccard': float('nan'),
+           'points': int(queried.sum())}
+    if pred.shape[0] < 2 or not queried.any():
+        return out
+    scale = np.array([TAPVID_SIZE / size[1], TAPVID_SIZE / size[0]])
+    p, t = pred[1:, queried] * scale, true[1:, queried] * scale
+    tv, pv = tv[1:, queried], pv[1:, queried]
+    with np.errstate(invalid='ignore'):
+        dist = np.linalg.norm(p - t, axis=-1)
+    dist[~np.isfinite(dist)] = np.inf
+    out['occlusion_accuracy'] = float(np.mean(pv == tv))
+    within, jaccard = [], []
+    for thr in TAPVID_THRESHOLDS_PX:
+        close = dist < thr
+        if tv.any():
+            within.append(float((close & tv).sum() / tv.sum()))
+        tp = (close & tv & pv).sum()
+        fp = (pv & ~(close & tv)).sum()
+        denom = tv.sum() + fp
+        jaccard.append(float(tp / denom) if denom else float('nan'))
+    out['delta_avg'] = float(np.mean(within)) if within else float('nan')
+    out['average_jaccard'] = float(np.nanmean(jaccard)) if np.isfinite(jaccard).any() else float('nan')
+    return out
