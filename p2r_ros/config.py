@@ -20,6 +20,7 @@ MATCHERS = ('ncc', 'sift', 'aliked', 'disk', 'dinov2')
 ALIGNMENTS = ('auto', 'none', 'translation2d', 'similarity3d')
 REWARDS = ('goal_distance', 'goal_distance_delta', 'dtw', 'sinkhorn', 'hudor')
 POINT_DIMS = ('auto', '2d', '3d')
+POINT_SELECTIONS = ('rigid', 'motion')
 
 
 @dataclass(frozen=True)
@@ -90,8 +91,25 @@ SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec('point_dims', 'auto', 'Point dimension: auto uses 3-D when both demo and rollout have '
               'depth and intrinsics, else 2-D; 3d refuses frames without them; 2d never reads depth.',
               choices=POINT_DIMS),
-    ParamSpec('use_agent_mask', True, 'Drop demo points that lie on the agent mask in the first frame (the '
-              'motion-onset heuristic applies with or without masks).'),
+    ParamSpec('use_agent_mask', True, 'Use the demo\'s agent masks where it has them: drop demo points on the '
+              'agent in the first frame, and take the agent covering a demo point for occlusion (the '
+              'motion-onset heuristic applies with or without masks). Rollouts never need masks.'),
+    ParamSpec('point_selection', 'rigid', 'How demo points are chosen: rigid finds the objects that move '
+              'rigidly in 3-D (RGB-D demos; a 2-D demo falls back to motion), motion keeps tracks that move '
+              'and are not the agent\'s (docs/benchmark_findings.md).', choices=POINT_SELECTIONS),
+    ParamSpec('max_demo_points', 48, 'The rigid selection keeps at most this many points per object, spread '
+              'over it (more cost more tracking per rollout frame).', low=3, high=10000),
+    ParamSpec('rigid_filter', True, 'In 3-D episodes, keep the rollout\'s points to the rigid motion of the demo '
+              'object they lie on (fitted each frame to the points tracked well), and track lost points on '
+              'from there.'),
+    ParamSpec('rigid_filter_threshold_m', 0.02, 'A tracked point farther than this from its object\'s fitted '
+              'motion is taken for lost (dragged off, hidden, or in a depth hole).', low=0.001, high=1.0,
+              unit='m'),
+    ParamSpec('depth_tolerance_m', 0.005, 'Depth agreement: a surface seen within this (plus '
+              'depth_tolerance_fraction of the depth) of where a point should be is that point.', low=0.0,
+              high=1.0, unit='m'),
+    ParamSpec('depth_tolerance_fraction', 0.005, 'The part of the depth agreement that grows with depth.',
+              low=0.0, high=1.0),
     ParamSpec('agent_occlusion', False, 'The LK tracker hides points on or near the agent mask and moves them '
               'with their neighbours (measured worse on the benchmark, so off by default).'),
     ParamSpec('agent_mask_dilate_px', 2, 'Grows the agent mask by this many pixels.', low=0, high=50,

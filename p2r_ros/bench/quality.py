@@ -31,6 +31,11 @@ from p2r_ros.errors import P2RError
 METHODS: dict[str, tuple[str, dict[str, Any], str]] = {
     'p2r': ('p2r', {}, 'P2R, default config (3-D, goal distance, agent masks, sift matcher)'),
     'p2r_2d': ('p2r', {'point_dims': '2d'}, 'P2R with 2-D points (pixels)'),
+    'p2r_motion': ('p2r', {'point_selection': 'motion'}, 'P2R keeping moving tracks that are not the agent\'s '
+                   '(the point selection before rigid)'),
+    'p2r_2d_motion': ('p2r', {'point_dims': '2d', 'point_selection': 'motion'}, 'P2R with 2-D points and the '
+                      'motion selection'),
+    'p2r_nofilter': ('p2r', {'rigid_filter': False}, 'P2R without the rollout\'s rigid filter'),
     'p2r_ncc': ('p2r', {'matcher': 'ncc'}, 'P2R with the ncc matcher (the default before sift)'),
     'p2r_2d_ncc': ('p2r', {'point_dims': '2d', 'matcher': 'ncc'}, 'P2R with 2-D points and the ncc matcher'),
     'p2r_delta': ('p2r', {'reward': 'goal_distance_delta'}, 'P2R, goal-distance delta'),

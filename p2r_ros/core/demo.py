@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import zipfile
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -23,7 +24,7 @@ from p2r_ros.core.types import DemoTracks, Frame
 from p2r_ros.errors import DemoError, InputError
 
 #: Bumped whenever the layout of a prepared demo changes; older files are refused.
-DEMO_FORMAT_VERSION = 2
+DEMO_FORMAT_VERSION = 3
 
 
 def grid_points(height: int, width: int, n: int) -> np.ndarray:
@@ -197,6 +198,156 @@ def demo_uses_3d(frames: Sequence[Frame], config: Any) -> bool:
     return True
 
 
+@dataclass
+class SeedSelection:
+    """Every seed of a demo, tracked, and the verdict on each.
+
+    Attributes:
+        seeds: ``(N, 2) float32`` pixels in the first frame.
+        tracks: ``(H, N, 2) float32`` pixels; visible: ``(H, N) bool``.
+        keep: ``(N,) bool``: task-relevant object points.
+        counts: how many seeds were dropped and why.
+        group: ``(N,) int`` the object each kept seed lies on (0, 1, ...; -1 for others), or None
+            when the selection does not know objects (``point_selection: motion``).
+        tracks_3d: ``(H, N, 3)`` metres where the selection knows them (NaN elsewhere), or None.
+    """
+
+    seeds: np.ndarray
+    tracks: np.ndarray
+    visible: np.ndarray
+    keep: np.ndarray
+    counts: dict[str, int]
+    group: np.ndarray | None = None
+    tracks_3d: np.ndarray | None = None
+
+
+def changed_region(frames: Sequence[Frame], config: Any) -> np.ndarray:
+    """``(H, W) bool``: pixels whose depth or brightness differed from the first frame's in some later
+    frame, apart from where the agent was (where masks are known): where the task's objects were,
+    and went."""
+    first = frames[0]
+    g0 = cv2.GaussianBlur(to_gray(first.rgb), (3, 3), 0).astype(np.int16)
+    d0 = None if first.depth is None else np.nan_to_num(first.depth, nan=0.0)
+    masks = config.use_agent_mask and all(f.agent_mask is not None for f in frames)
+    reach = config.agent_mask_dilate_px + 1
+    agent0 = dilate_mask(first.agent_mask, reach) if masks else None
+    changed = np.zeros(first.size, bool)
+    for f in frames[1:]:
+        c = np.abs(g0 - cv2.GaussianBlur(to_gray(f.rgb), (3, 3), 0).astype(np.int16)) > 20
+        if d0 is not None and f.depth is not None:
+            d1 = np.nan_to_num(f.depth, nan=0.0)
+            c |= (d0 > 0) & (d1 > 0) & (np.abs(d0 - d1) > config.depth_tolerance_m + config.depth_tolerance_fraction * d0)
+        if masks:
+            c &= ~agent0 & ~dilate_mask(f.agent_mask, reach)
+        changed |= c
+    opened = cv2.morphologyEx(changed.astype(np.uint8), cv2.MORPH_OPEN, np.ones((2, 2), np.uint8))
+    return opened > 0
+
+
+#: At most this many extra seeds are put into the region that changed.
+MAX_DENSE_SEEDS = 800
+
+
+def dense_seeds(region: np.ndarray, grid_step: float) -> np.ndarray:
+    """``(m, 2) float32``: seeds on a lattice finer than the grid's (half its step, or as fine as
+    :data:`MAX_DENSE_SEEDS` allows, down to a pixel) inside ``region``, offset from the grid's points."""
+    area = int(region.sum())
+    if area == 0:
+        return np.zeros((0, 2), np.float32)
+    step = max(1.0, min(grid_step / 2.0, np.sqrt(area / MAX_DENSE_SEEDS)))
+    h, w = region.shape
+    us = np.arange(step / 2.0 + grid_step / 4.0, w, step)
+    vs = np.arange(step / 2.0 + grid_step / 4.0, h, step)
+    uu, vv = np.meshgrid(us, vs)
+    pts = np.stack([uu.ravel(), vv.ravel()], axis=1)
+    inside = region[np.clip(np.rint(pts[:, 1]).astype(int), 0, h - 1), np.clip(np.rint(pts[:, 0]).astype(int), 0, w - 1)]
+    return pts[inside].astype(np.float32)
+
+
+def _spread(points: np.ndarray, k: int) -> np.ndarray:
+    """Indices of ``k`` of ``(n, 2)`` points spread over them (farthest-point sampling from the centre)."""
+    n = len(points)
+    if n <= k:
+        return np.arange(n)
+    chosen = [int(np.argmin(np.linalg.norm(points - points.mean(axis=0), axis=1)))]
+    d = np.linalg.norm(points - points[chosen[0]], axis=1)
+    for _ in range(k - 1):
+        i = int(np.argmax(d))
+        chosen.append(i)
+        d = np.minimum(d, np.linalg.norm(points - points[i], axis=1))
+    return np.sort(np.array(chosen))
+
+
+def _demo_tracker(config: Any, *, max_agent_share: float = 0.25) -> Any:
+    """The demo's tracker: the configured one, hiding points that the agent covers where masks are used
+    (with LK: also points whose window is more than ``max_agent_share`` agent)."""
+    if config.tracker == 'lk':
+        from p2r_ros.core.track import LucasKanadeTracker
+
+        return LucasKanadeTracker(window_px=config.lk_window_px, levels=config.lk_levels,
+                                  fb_threshold_px=config.lk_fb_threshold_px,
+                                  agent_mask_dilate_px=config.agent_mask_dilate_px,
+                                  use_agent_mask=config.use_agent_mask, max_agent_share=max_agent_share)
+    return make_tracker(config)
+
+
+def select_seeds(frames: Sequence[Frame], config: Any, *, use_3d: bool | None = None) -> SeedSelection:
+    """Seed the first demo frame, track every seed through the demo and decide which to keep.
+
+    With ``point_selection: rigid`` and an RGB-D demo (``use_3d``), the objects are found as rigid
+    motions (:func:`p2r_ros.core.objects.find_objects`) and extra seeds go into the region that
+    changed; otherwise tracks that move and are not the agent's are kept (:func:`select_task_points`).
+    """
+    frames = list(frames)
+    h, w = frames[0].size
+    seeds = grid_points(h, w, config.grid_size)
+    if use_3d is None:
+        use_3d = demo_uses_3d(frames, config)
+    rigid = config.point_selection == 'rigid' and use_3d
+    if not rigid:
+        tracks, visible = track_sequence(make_tracker(config), frames, seeds)
+        keep, counts = select_task_points(tracks, visible, [f.agent_mask for f in frames], config, frames=frames)
+        return SeedSelection(seeds, tracks, visible, keep, counts)
+    from p2r_ros.core.objects import find_objects
+
+    extra = dense_seeds(changed_region(frames, config), w / config.grid_size)
+    seeds = np.vstack([seeds, extra]).astype(np.float32)
+    tracks, visible = track_sequence(_demo_tracker(config), frames, seeds)
+    masks = [f.agent_mask for f in frames]
+    have_masks = config.use_agent_mask and all(m is not None for m in masks)
+    # A second set of tracks, hidden only where the agent covers the point itself: next to the gripper
+    # that pushes it, a small object is tracked (and dragged: these tracks only propose motions).
+    proposals = [(tracks, visible)]
+    if have_masks and config.tracker == 'lk':
+        proposals.append(track_sequence(_demo_tracker(config, max_agent_share=2.0), frames, seeds))
+    H = len(frames)
+    onset = max(1, int(round(config.agent_heuristic_fraction * (H - 1))))
+    disp = np.linalg.norm(tracks - tracks[0:1], axis=2)
+    if have_masks:
+        agent = mask_at(dilate_mask(masks[0], config.agent_mask_dilate_px), seeds)
+    else:
+        agent = disp[: onset + 1].max(axis=0) > max(config.min_motion_px, 1.0)
+    objects = find_objects(frames, seeds, tracks, visible, agent, config, proposals=proposals)
+    if not (objects.group >= 0).any():
+        # No rigid motion stands out (an object that moves a few pixels, mostly under the gripper):
+        # keep the moving tracks, as the motion selection does, on the occlusion-aware tracks.
+        keep, counts = select_task_points(tracks, visible, masks, config, frames=frames)
+        counts.update({'dense_seeds': int(len(extra)), 'rigid_objects': 0, 'fallback_motion': 1})
+        return SeedSelection(seeds, tracks, visible, keep, counts)
+    keep = objects.group >= 0
+    for g in np.unique(objects.group[keep]):
+        members = np.flatnonzero(objects.group == g)
+        drop = np.setdiff1d(members, members[_spread(seeds[members], config.max_demo_points)])
+        keep[drop] = False
+    group = np.where(keep, objects.group, -1)
+    out_tracks = np.where(keep[None, :, None], objects.tracks_2d, tracks).astype(np.float32)
+    out_visible = np.where(keep[None, :], objects.visible, visible)
+    counts = {'seeded': int(len(seeds)), 'dense_seeds': int(len(extra)), 'dropped_agent': int(agent.sum()),
+              **{f'rigid_{k}': v for k, v in objects.counts.items()}, 'kept': int(keep.sum()),
+              'agent_from_masks': int(have_masks)}
+    return SeedSelection(seeds, out_tracks, out_visible, keep, counts, group=group, tracks_3d=objects.tracks_3d)
+
+
 def prepare_demo(frames: Sequence[Frame], config: Any, *, source: dict[str, Any] | None = None) -> DemoTracks:
     """Track an N x N grid through the demo and keep the task-relevant object points.
 
@@ -207,14 +358,19 @@ def prepare_demo(frames: Sequence[Frame], config: Any, *, source: dict[str, Any]
     """
     frames = check_frames(frames)
     use_3d = demo_uses_3d(frames, config)
+    return demo_from_selection(frames, select_seeds(frames, config, use_3d=use_3d), config, use_3d=use_3d,
+                               source=source)
+
+
+def demo_from_selection(frames: Sequence[Frame], sel: SeedSelection, config: Any, *, use_3d: bool,
+                        source: dict[str, Any] | None = None) -> DemoTracks:
+    """The prepared demo of a :func:`select_seeds` result (its kept points, lifted to 3-D with ``use_3d``)."""
     h, w = frames[0].size
-    seeds = grid_points(h, w, config.grid_size)
-    tracker = make_tracker(config)
-    tracks, visible = track_sequence(tracker, frames, seeds)
-    masks = [f.agent_mask for f in frames]
-    keep, counts = select_task_points(tracks, visible, masks, config, frames=frames)
+    tracks, visible, keep, counts = sel.tracks, sel.visible, sel.keep.copy(), dict(sel.counts)
     tracks_3d = None
-    if use_3d and keep.any():
+    if use_3d and keep.any() and sel.tracks_3d is not None:
+        tracks_3d = sel.tracks_3d[:, keep].astype(np.float32)
+    elif use_3d and keep.any():
         t3, has_depth = lift_tracks(frames, tracks[:, keep], config)
         lifted = np.flatnonzero(keep)
         counts['dropped_no_depth'] = int((~has_depth).sum())
@@ -243,6 +399,7 @@ def prepare_demo(frames: Sequence[Frame], config: Any, *, source: dict[str, Any]
         visible=visible[:, keep],
         first_rgb=frames[0].rgb.copy(),
         tracks_3d=tracks_3d,
+        groups=None if sel.group is None else sel.group[keep].astype(np.int32),
         first_agent_mask=None if frames[0].agent_mask is None else frames[0].agent_mask.copy(),
         K=None if frames[0].K is None else np.asarray(frames[0].K, dtype=np.float64),
         metadata=metadata,
@@ -258,6 +415,8 @@ def save_demo(demo: DemoTracks, path: str | Path) -> Path:
     }
     if demo.tracks_3d is not None:
         arrays['tracks_3d'] = demo.tracks_3d
+    if demo.groups is not None:
+        arrays['groups'] = demo.groups
     if demo.first_agent_mask is not None:
         arrays['first_agent_mask'] = demo.first_agent_mask
     if demo.K is not None:
@@ -296,7 +455,7 @@ def load_demo_npz(path: str | Path) -> DemoTracks:
             raise DemoError(msg)
     demo = DemoTracks(
         tracks_2d=arrays['tracks_2d'], visible=arrays['visible'], first_rgb=arrays['first_rgb'],
-        tracks_3d=arrays.get('tracks_3d'), first_agent_mask=arrays.get('first_agent_mask'),
+        tracks_3d=arrays.get('tracks_3d'), groups=arrays.get('groups'), first_agent_mask=arrays.get('first_agent_mask'),
         K=arrays.get('K'), metadata=metadata,
     )
     if demo.num_points == 0 or demo.length < 2:

@@ -16,7 +16,8 @@ import numpy as np
 
 from p2r_ros.core.align import Alignment, fit_alignment, resolve_alignment
 from p2r_ros.core import kernels
-from p2r_ros.core.geometry import lift_points, valid_depth_fraction
+from p2r_ros.core.geometry import lift_points, project_points, valid_depth_fraction
+from p2r_ros.core.rigid import RigidFilter
 from p2r_ros.core.match import PointMatcher, make_matcher
 from p2r_ros.core.reward import episode_return, make_reward
 from p2r_ros.core.track import PointTracker, make_tracker
@@ -77,6 +78,7 @@ class EpisodeScorer:
         self._used: np.ndarray | None = None
         self._reward = None
         self._prev_3d: np.ndarray | None = None
+        self._filter: RigidFilter | None = None
         self._last_reward = 0.0
         self._matched = np.zeros((0, 2), np.float32)
         self._confidence = np.zeros(0, np.float32)
@@ -142,6 +144,12 @@ class EpisodeScorer:
         tracker = self._tracker_given if self._tracker_given is not None else make_tracker(self.config)
         tracker.start(frame, matched)
         self._tracker = tracker
+        self._filter = None
+        if dims == 3 and self.demo.groups is not None and self.config.rigid_filter:
+            # Points on one demo object share its motion: keep the rollout's points to it.
+            groups = np.where(used & np.isfinite(x0).all(axis=1), self.demo.groups, -1)
+            if (groups >= 0).sum() >= 3:
+                self._filter = RigidFilter(x0, groups, threshold_m=self.config.rigid_filter_threshold_m)
         self._reward = make_reward(self.config.reward, self.demo.tracks(dims)[:, used],
                                    epsilon=self.config.sinkhorn_epsilon,
                                    max_frames=self.config.max_episode_frames)
@@ -178,6 +186,18 @@ class EpisodeScorer:
             # A point in a depth hole keeps its last valid 3-D position.
             x = lift_points(frame.depth, frame.K, step.points, min_depth=self.config.min_depth_m,
                             max_depth=self.config.max_depth_m, hold=self._prev_3d)
+            if self._filter is not None:
+                kept = self._filter.step(x, step.visible)
+                x = kept.points
+                moved = ~kept.inliers & (self._filter.groups >= 0)
+                correct = getattr(self._tracker, 'correct', None)
+                if moved.any() and correct is not None:
+                    # The tracker goes on from where the object's motion puts the points it lost.
+                    uv = project_points(x[moved], frame.K)
+                    ok = np.isfinite(uv).all(axis=1)
+                    correct(np.flatnonzero(moved)[ok], uv[ok].astype(np.float32))
+                    self.points_2d = self.points_2d.copy()
+                    self.points_2d[np.flatnonzero(moved)[ok]] = uv[ok]
             self._prev_3d = x
         else:
             x = step.points.astype(np.float64)

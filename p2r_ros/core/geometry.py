@@ -56,6 +56,16 @@ def unproject(points: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
     return np.stack([x, y, z], axis=1)
 
 
+def project_points(X: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """``(n, 3)`` camera-frame metres to ``(n, 2)`` pixels (NaN rows for points at or behind the camera)."""
+    X = np.asarray(X, np.float64)
+    z = X[:, 2]
+    with np.errstate(divide='ignore', invalid='ignore'):
+        uv = np.stack([K[0, 0] * X[:, 0] / z + K[0, 2], K[1, 1] * X[:, 1] / z + K[1, 2]], axis=1)
+    uv[~(z > 0)] = np.nan
+    return uv
+
+
 def lift_points(
     depth: np.ndarray,
     K: np.ndarray,

@@ -137,8 +137,6 @@ class LucasKanadeTracker:
 
     name = 'lk'
     latency_frames = 0
-    #: A point whose LK window is more than this share agent is hidden (it would be dragged).
-    max_agent_share = 0.25
 
     def __init__(
         self,
@@ -149,12 +147,16 @@ class LucasKanadeTracker:
         agent_mask_dilate_px: int = 2,
         use_agent_mask: bool = True,
         appearance_threshold: float = 0.5,
+        max_agent_share: float = 0.25,
     ) -> None:
         self.window = (int(window_px), int(window_px))
         self.levels = int(levels)
         self.fb_threshold = float(fb_threshold_px)
         self.mask_dilate = int(agent_mask_dilate_px)
         self.use_agent_mask = use_agent_mask
+        #: With masks, a point whose LK window is more than this share agent is hidden (it would be
+        #: dragged); above 1, only a point on the agent is.
+        self.max_agent_share = float(max_agent_share)
         self.criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
         self.appearance_patch = 9
         self.appearance_threshold = float(appearance_threshold)
@@ -192,6 +194,14 @@ class LucasKanadeTracker:
         scale = 1 << self.levels
         return kernels.window(np.ascontiguousarray(points, np.float32), (max(self.window) + 8) * scale, scale,
                               int(w), int(h))
+
+    def correct(self, which: np.ndarray, points: np.ndarray) -> None:
+        """Move the points ``which`` (indices) to ``points`` ``(k, 2)`` pixels in the frame last stepped
+        into: the next step tracks them from there (a rigid filter's estimate where they were lost)."""
+        if self._points is None or len(which) == 0:
+            return
+        self._points[which] = points
+        self._velocity[which] = 0.0
 
     def step(self, frame: Frame) -> TrackStep:
         if self._prev_rgb is None or self._points is None or self._anchor is None:

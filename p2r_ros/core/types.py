@@ -90,6 +90,8 @@ class DemoTracks:
         tracks_2d: ``(H, n, 2) float32`` pixel positions of the kept points in each demo frame.
         tracks_3d: ``(H, n, 3) float32`` metres in the demo camera frame, or ``None`` without depth.
         visible: ``(H, n) bool`` the tracker's visibility of each kept point.
+        groups: ``(n,) int`` the rigid object each point lies on (0, 1, ...), or ``None`` when the
+            demo's selection did not group its points.
         first_rgb: ``(h, w, 3) uint8`` first demo frame, the appearance used for matching.
         first_agent_mask: ``(h, w) bool`` or ``None``.
         K: ``(3, 3)`` demo intrinsics or ``None``.
@@ -100,6 +102,7 @@ class DemoTracks:
     visible: np.ndarray
     first_rgb: np.ndarray
     tracks_3d: np.ndarray | None = None
+    groups: np.ndarray | None = None
     first_agent_mask: np.ndarray | None = None
     K: np.ndarray | None = None
     metadata: dict[str, Any] = field(default_factory=dict)
