@@ -10,9 +10,9 @@ without it; a bag truncated part-way yields every frame that could be read, then
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import struct
-from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator, Sequence
@@ -22,6 +22,7 @@ import numpy as np
 from p2r_ros.core.types import Frame
 from p2r_ros.errors import BagError, InputError
 from p2r_ros.io import images
+from p2r_ros.io.sync import PairedFrame, StampPairer
 
 IMAGE_TYPE = 'sensor_msgs/msg/Image'
 COMPRESSED_TYPE = 'sensor_msgs/msg/CompressedImage'
@@ -43,6 +44,28 @@ def typestore() -> Any:
     from rosbags.typesys import Stores, get_typestore
 
     return get_typestore(Stores.ROS2_JAZZY)
+
+
+@contextlib.contextmanager
+def open_bag(path: str | Path) -> Iterator[Any]:
+    """A rosbags ``AnyReader`` of the bag at ``path``, open for the ``with`` block; a missing or broken bag
+    raises :class:`BagError` naming it."""
+    from rosbags.highlevel import AnyReader
+
+    p = Path(path)
+    if not p.exists():
+        msg = f'bag {p} does not exist'
+        raise BagError(msg)
+    reader = AnyReader([p], default_typestore=typestore())
+    try:
+        reader.open()
+    except Exception as err:  # rosbags raises several unrelated types for broken bags
+        msg = f'bag {p} cannot be opened ({type(err).__name__}: {err})'
+        raise BagError(msg) from err
+    try:
+        yield reader
+    finally:
+        reader.close()
 
 
 def is_bag(path: str | Path) -> bool:
@@ -227,37 +250,8 @@ class BagFrameReader:
         roles = {c.id: role for role, conns in (('color', color), ('depth', depth), ('mask', mask), ('info', info),
                                                 ('scalar', scalar)) for c in conns}
         cdr = isinstance(self._reader, StreamingMcap) or bool(getattr(self._reader, 'is2', False))  # ROS 2
-        pending: deque[tuple[int, np.ndarray]] = deque()
-        buffers: dict[str, deque[tuple[int, Any]]] = {'depth': deque(maxlen=64), 'mask': deque(maxlen=64)}
-        latest = {'depth': -1, 'mask': -1}
-        K: np.ndarray | None = None
-        tol = self.tolerance_ns
-
-        def ready(stamp: int) -> bool:
-            return all(latest[r] > stamp + tol for r, on in (('depth', bool(depth)), ('mask', bool(mask))) if on)
-
-        def pair(stamp: int, rgb: np.ndarray) -> Frame:
-            frame = Frame(rgb=rgb, K=K, stamp_ns=stamp)
-            for role, conns in (('depth', depth), ('mask', mask)):
-                if not conns:
-                    continue
-                best = min(buffers[role], key=lambda e: abs(e[0] - stamp), default=None)
-                if best is None or abs(best[0] - stamp) > tol:
-                    self._problem(f'some frames on {t.color} have no {role} within {tol / 1e9:.3f} s on '
-                                  f'{t.depth if role == "depth" else t.agent_mask}')
-                    continue
-                arr = best[1]
-                if arr.shape != rgb.shape[:2]:
-                    topic = t.depth if role == 'depth' else t.agent_mask
-                    self._problem(f'{topic} is {arr.shape[1]}x{arr.shape[0]} px but {t.color} is '
-                                  f'{rgb.shape[1]}x{rgb.shape[0]} px; {role} is dropped for those frames')
-                    continue
-                if role == 'depth':
-                    frame.depth = arr
-                else:
-                    frame.agent_mask = arr
-            return frame
-
+        pairer = StampPairer(depth=bool(depth), mask=bool(mask), info=bool(depth), tolerance_ns=self.tolerance_ns,
+                             unpaired='keep', history=64, backlog=None)
         try:
             for conn, log_ns, raw in self._reader.messages(connections=wanted):
                 role = roles[conn.id]
@@ -272,31 +266,13 @@ class BagFrameReader:
                 if role == 'scalar':
                     self.scalars[conn.topic].append((int(log_ns), float(msg.data)))
                     continue
-                stamp = _stamp_ns(msg, log_ns)
                 try:
-                    if role == 'color':
-                        rgb = (images.compressed_color_to_rgb(msg, f'{conn.topic}') if conn.msgtype == COMPRESSED_TYPE
-                               else images.color_to_rgb(msg, f'{conn.topic}'))
-                        pending.append((stamp, rgb))
-                    elif role == 'depth':
-                        arr = (images.compressed_to_array(msg, conn.topic).astype(np.float32) / 1000.0
-                               if conn.msgtype == COMPRESSED_TYPE else images.depth_to_metres(msg, conn.topic))
-                        buffers['depth'].append((stamp, arr))
-                        latest['depth'] = max(latest['depth'], stamp)
-                    elif role == 'mask':
-                        arr = (images.compressed_to_array(msg, conn.topic) > 0 if conn.msgtype == COMPRESSED_TYPE
-                               else images.mask_to_bool(msg, conn.topic))
-                        buffers['mask'].append((stamp, arr))
-                        latest['mask'] = max(latest['mask'], stamp)
-                    else:
-                        K = images.camera_info_to_K(msg, conn.topic)
+                    payload = self._convert(role, conn, msg)
                 except InputError as err:
                     self._problem(f'{err}; those messages are skipped')
                     continue
-                while pending and ready(pending[0][0]) and (K is not None or not depth):
-                    stamp0, rgb0 = pending.popleft()
-                    self.frame_count += 1
-                    yield pair(stamp0, rgb0)
+                for paired in pairer.add(role, _stamp_ns(msg, log_ns), payload):
+                    yield self._frame(paired)
         except BagError:
             raise
         except GeneratorExit:
@@ -305,10 +281,50 @@ class BagFrameReader:
             msg = (f'bag {self.path} is truncated or corrupt after {self.frame_count} frames on {t.color} '
                    f'({type(err).__name__}: {err}); the frames before that were read')
             raise BagError(msg) from err
-        while pending:
-            stamp0, rgb0 = pending.popleft()
-            self.frame_count += 1
-            yield pair(stamp0, rgb0)
+        for paired in pairer.flush():
+            yield self._frame(paired)
+
+    @staticmethod
+    def _convert(role: str, conn: Any, msg: Any) -> Any:
+        """A decoded message of ``role`` as the array (or K) that a :class:`Frame` holds."""
+        compressed = conn.msgtype == COMPRESSED_TYPE
+        if role == 'color':
+            return (images.compressed_color_to_rgb(msg, conn.topic) if compressed
+                    else images.color_to_rgb(msg, conn.topic))
+        if role == 'depth':
+            return (images.compressed_to_array(msg, conn.topic).astype(np.float32) / 1000.0 if compressed
+                    else images.depth_to_metres(msg, conn.topic))
+        if role == 'mask':
+            return (images.compressed_to_array(msg, conn.topic) > 0 if compressed
+                    else images.mask_to_bool(msg, conn.topic))
+        return images.camera_info_to_K(msg, conn.topic)
+
+    def _frame(self, paired: PairedFrame) -> Frame:
+        """The :class:`Frame` of a paired colour image; what could not be paired is a problem."""
+        t, tol = self.topics, self.tolerance_ns
+        rgb = paired.color
+        frame = Frame(rgb=rgb, K=paired.info, stamp_ns=paired.stamp_ns)
+        for role, topic in (('depth', t.depth), ('mask', t.agent_mask)):
+            if role in paired.missing:
+                self._problem(f'some frames on {t.color} have no {role} within {tol / 1e9:.3f} s on {topic}')
+                continue
+            arr = paired.depth if role == 'depth' else paired.mask
+            if arr is None:
+                continue
+            if role == 'depth' and paired.info is None:
+                self._problem(f'no camera_info on {t.camera_info} came before some frames with depth; depth '
+                              'is dropped for those frames')
+                continue
+            if arr.shape != rgb.shape[:2]:
+                self._problem(f'{topic} is {arr.shape[1]}x{arr.shape[0]} px but {t.color} is '
+                              f'{rgb.shape[1]}x{rgb.shape[0]} px; {role} is dropped for those frames')
+                continue
+            if role == 'depth':
+                frame.depth = arr
+            else:
+                frame.agent_mask = arr
+        self.frame_count += 1
+        return frame
 
 
 class _StreamConn:

@@ -1,99 +1,175 @@
-"""Pairing a colour stream with optional depth and mask streams by stamp, with bounded memory.
+"""Pairing a colour stream with depth, mask and camera_info by header stamp, in bounded memory.
 
-ROS-free (message_filters is not available as a wheel): the node feeds it messages with their
-stamps and gets ``(stamp, colour, depth, mask)`` groups back. A colour image waits at most
-``timeout_ns`` (in receipt time) for its companions; then it is dropped and counted.
+ROS-free (message_filters is not available as a wheel), and the one pairer of p2r_ros: the live
+pipeline (:mod:`p2r_ros.live`) and the bag reader (:class:`p2r_ros.io.bag.BagFrameReader`, which the
+rescorer reads with) both feed it, so live and offline pair the same messages into the same frames.
+
+The rule. A colour image takes, from each companion stream it needs (depth, mask), the message
+whose stamp is nearest its own and at most ``tolerance_ns`` away; of two equally near, the one that
+came first. The choice is final as soon as no later message can beat it: a stream's messages come
+in stamp order, so once one stamped at least the best distance after the colour image has been
+seen, nothing nearer can come, and once one stamped more than ``tolerance_ns`` after it has been
+seen with none within the tolerance, there is none. When depth is needed, a frame also needs the
+intrinsics: it leaves once a camera_info has been seen, and carries the newest one. Frames leave in
+the order their colour images came.
+
+What becomes of a colour image that has no companion within the tolerance is the caller's policy:
+``unpaired='drop'`` (live) drops it and counts the cause; ``'keep'`` (offline) lets it leave
+without that companion, named in :attr:`PairedFrame.missing`. Live, a colour image also gives up
+after waiting ``timeout_ns`` (receipt time): it leaves with the best companion it has, if that is
+within the tolerance, or is dropped.
 """
 
 from __future__ import annotations
 
-from collections import deque
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Any
 
+COMPANIONS = ('depth', 'mask')
+#: Causes under which :attr:`StampPairer.dropped` counts colour images it gave up on.
+DROP_CAUSES = ('unpaired_depth', 'unpaired_mask', 'no_camera_info', 'pairing_backlog')
+
+_UNDECIDED = object()  # a companion not chosen yet (``None`` is a decision: none within the tolerance)
+
 
 @dataclass
-class SyncedGroup:
+class PairedFrame:
+    """A colour image and what was paired with it.
+
+    Attributes:
+        stamp_ns: the colour image's header stamp, integer ns.
+        color, depth, mask: the payloads as they were added (``None``: not needed, or none paired).
+        info: the newest camera_info payload when the frame left (``None`` before the first).
+        received_ns: when the colour image was added (the caller's clock, ns).
+        missing: companions that were needed and not found ('depth', 'mask', 'camera_info').
+    """
+
     stamp_ns: int
     color: Any
     depth: Any = None
     mask: Any = None
+    info: Any = None
     received_ns: int = 0
+    missing: tuple[str, ...] = ()
+    _chosen: dict[str, Any] = field(default_factory=dict, repr=False)
 
 
-@dataclass
-class StampSynchronizer:
-    """Approximate-time pairing of colour with depth and/or mask.
+class StampPairer:
+    """Approximate-time pairing by the rule in the module docstring.
 
     Args:
-        need_depth, need_mask: which companions a colour image waits for.
-        tolerance_ns: largest stamp difference of a pair.
-        timeout_ns: how long (receipt time) a colour image waits before it is dropped.
-        history: how many companion messages are remembered.
+        depth, mask: which companion streams a colour image needs.
+        info: whether a frame needs a camera_info before it leaves (set it when depth is needed).
+        tolerance_ns: the largest stamp difference of a pair.
+        unpaired: ``'drop'`` or ``'keep'`` a colour image without a needed companion.
+        timeout_ns: live only: how long (receipt time) a colour image waits; ``None``: as long as it takes.
+        history: companion messages remembered per stream.
+        backlog: colour images waiting at most; beyond it the oldest is given up (``None``: unbounded).
     """
 
-    need_depth: bool
-    need_mask: bool
-    tolerance_ns: int
-    timeout_ns: int
-    history: int = 16
-    dropped_unpaired: int = 0
-    _pending: deque = field(default_factory=deque)
-    _depth: deque = field(default_factory=deque)
-    _mask: deque = field(default_factory=deque)
+    def __init__(self, *, depth: bool, mask: bool, info: bool, tolerance_ns: int, unpaired: str = 'drop',
+                 timeout_ns: int | None = None, history: int = 16, backlog: int | None = 16) -> None:
+        if unpaired not in ('drop', 'keep'):
+            msg = f"unpaired must be 'drop' or 'keep', got {unpaired!r}"
+            raise ValueError(msg)
+        self.needs = tuple(role for role, on in (('depth', depth), ('mask', mask)) if on)
+        self.need_info = info
+        self.tolerance_ns = int(tolerance_ns)
+        self.timeout_ns = timeout_ns
+        self.unpaired = unpaired
+        self.dropped: Counter[str] = Counter()
+        self._pending: deque[PairedFrame] = deque()
+        self._backlog = backlog
+        self._buffers: dict[str, deque[tuple[int, Any]]] = {r: deque(maxlen=history) for r in COMPANIONS}
+        self._newest: dict[str, int | None] = {r: None for r in COMPANIONS}
+        self._info: Any = None
 
-    def __post_init__(self) -> None:
-        self._depth = deque(maxlen=self.history)
-        self._mask = deque(maxlen=self.history)
-        self._pending = deque(maxlen=self.history)
+    # -- feeding ---------------------------------------------------------------------------------
+    def add(self, role: str, stamp_ns: int, payload: Any, now_ns: int = 0) -> list[PairedFrame]:
+        """Add a message of ``role`` ('color', 'depth', 'mask' or 'info'); returns the frames that left.
 
-    def _closest(self, buf: deque, stamp: int) -> Any:
-        best, best_dt = None, None
-        for s, msg in buf:
-            dt = abs(s - stamp)
-            if dt <= self.tolerance_ns and (best_dt is None or dt < best_dt):
-                best, best_dt = msg, dt
-        return best
+        A stream's messages are expected in stamp order; an info's stamp is not used.
+        """
+        if role == 'color':
+            if self._backlog is not None and len(self._pending) >= self._backlog:
+                self._pending.popleft()
+                self.dropped['pairing_backlog'] += 1
+            self._pending.append(PairedFrame(int(stamp_ns), payload, received_ns=int(now_ns)))
+        elif role == 'info':
+            self._info = payload
+        elif role in COMPANIONS:
+            self._buffers[role].append((int(stamp_ns), payload))
+            newest = self._newest[role]
+            self._newest[role] = int(stamp_ns) if newest is None else max(newest, int(stamp_ns))
+        else:
+            msg = f'unknown role {role!r}; use color, depth, mask or info'
+            raise ValueError(msg)
+        return self._drain(now_ns, final=False)
 
-    def _try(self, group: SyncedGroup) -> bool:
-        if self.need_depth and group.depth is None:
-            group.depth = self._closest(self._depth, group.stamp_ns)
-        if self.need_mask and group.mask is None:
-            group.mask = self._closest(self._mask, group.stamp_ns)
-        return (not self.need_depth or group.depth is not None) and (not self.need_mask or group.mask is not None)
+    def poll(self, now_ns: int) -> list[PairedFrame]:
+        """Let colour images that waited ``timeout_ns`` give up (call it periodically, live)."""
+        return self._drain(now_ns, final=False)
 
-    def _drain(self, now_ns: int) -> list[SyncedGroup]:
-        out = []
-        keep: deque = deque(maxlen=self.history)
-        for g in self._pending:
-            if self._try(g):
-                out.append(g)
-            elif now_ns - g.received_ns > self.timeout_ns:
-                self.dropped_unpaired += 1
-            else:
-                keep.append(g)
-        self._pending = keep
-        out.sort(key=lambda g: g.stamp_ns)
-        return out
-
-    def add_color(self, stamp_ns: int, msg: Any, now_ns: int) -> list[SyncedGroup]:
-        if len(self._pending) == self._pending.maxlen:
-            self.dropped_unpaired += 1
-        self._pending.append(SyncedGroup(stamp_ns, msg, received_ns=now_ns))
-        return self._drain(now_ns)
-
-    def add_depth(self, stamp_ns: int, msg: Any, now_ns: int) -> list[SyncedGroup]:
-        self._depth.append((stamp_ns, msg))
-        return self._drain(now_ns)
-
-    def add_mask(self, stamp_ns: int, msg: Any, now_ns: int) -> list[SyncedGroup]:
-        self._mask.append((stamp_ns, msg))
-        return self._drain(now_ns)
-
-    def poll(self, now_ns: int) -> list[SyncedGroup]:
-        """Expire colour images that waited too long (call periodically)."""
-        return self._drain(now_ns)
+    def flush(self) -> list[PairedFrame]:
+        """End of the stream: every waiting colour image leaves or is dropped with what there is."""
+        return self._drain(0, final=True)
 
     @property
-    def pending(self) -> int:
+    def waiting(self) -> int:
+        """Colour images waiting for a companion."""
         return len(self._pending)
+
+    # -- the rule --------------------------------------------------------------------------------
+    def _choose(self, frame: PairedFrame, role: str, give_up: bool) -> Any:
+        """The companion of ``role`` for ``frame`` if it is final (None: none within tolerance), else _UNDECIDED."""
+        stamp, tol = frame.stamp_ns, self.tolerance_ns
+        best, best_dt = None, None
+        for s, payload in self._buffers[role]:
+            dt = abs(s - stamp)
+            if dt <= tol and (best_dt is None or dt < best_dt):
+                best, best_dt = payload, dt
+        newest = self._newest[role]
+        if best_dt is not None and newest is not None and newest - stamp >= best_dt:
+            return best
+        if best_dt is None and newest is not None and newest > stamp + tol:
+            return None
+        return best if give_up else _UNDECIDED
+
+    def _settle(self, frame: PairedFrame, give_up: bool) -> bool:
+        """Choose what can be chosen for ``frame``; True when it is ready to leave."""
+        ready = True
+        for role in self.needs:
+            if role in frame._chosen:
+                continue
+            choice = self._choose(frame, role, give_up)
+            if choice is _UNDECIDED:
+                ready = False
+            else:
+                frame._chosen[role] = choice
+        if self.need_info and self._info is None and not give_up:
+            ready = False
+        return ready
+
+    def _drain(self, now_ns: int, *, final: bool) -> list[PairedFrame]:
+        out: list[PairedFrame] = []
+        for frame in self._pending:  # choose early, before a companion ages out of its buffer
+            if len(frame._chosen) < len(self.needs):
+                self._settle(frame, give_up=False)
+        while self._pending:
+            frame = self._pending[0]
+            timed_out = self.timeout_ns is not None and now_ns - frame.received_ns > self.timeout_ns
+            if not self._settle(frame, give_up=final or timed_out):
+                break
+            self._pending.popleft()
+            frame.depth, frame.mask = frame._chosen.get('depth'), frame._chosen.get('mask')
+            frame.info = self._info
+            missing = [role for role in self.needs if frame._chosen[role] is None]
+            if self.need_info and self._info is None:
+                missing.append('camera_info')
+            frame.missing = tuple(missing)
+            if missing and self.unpaired == 'drop':
+                self.dropped['no_camera_info' if missing == ['camera_info'] else f'unpaired_{missing[0]}'] += 1
+                continue
+            out.append(frame)
+        return out
