@@ -81,7 +81,7 @@ def test_success_flag_at_the_end(bag):
 
 @pytest.mark.parametrize('bag', ALL_BAGS[:3], ids=lambda p: f'{p.parent.name}/{p.name}')
 def test_scalars_read_in_the_frame_pass_equal_the_deserialised_ones(bag):
-    from p2r_ros.cli.rescore import SIM_TOPICS
+    from p2r_ros.rescore import SIM_TOPICS
 
     with BagFrameReader(bag, scalar_topics=SIM_TOPICS) as r:
         n = sum(1 for _ in r.frames())
@@ -244,8 +244,9 @@ def test_lk_window_tracks_like_the_whole_frame_and_crops_large_frames():
     frames = read_frames(BAGS / 'drawer-open-v3' / 'rollout_000')[:20]
     ys, xs = np.mgrid[30:100:8j, 30:100:8j]
     pts = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.float32)
-    a, va = track_sequence(LucasKanadeTracker(window_px=9, levels=2), frames, pts)
-    b, vb = track_sequence(WholeFrame(window_px=9, levels=2), frames, pts)
+    a, va = track_sequence(LucasKanadeTracker(window_px=9, levels=2, fb_threshold_px=1.0, agent_mask_dilate_px=2, use_agent_mask=True), frames, pts)
+    b, vb = track_sequence(WholeFrame(window_px=9, levels=2, fb_threshold_px=1.0, agent_mask_dilate_px=2,
+                                      use_agent_mask=True), frames, pts)
     assert np.array_equal(a, b) and np.array_equal(va, vb)
-    x0, y0, x1, y1 = LucasKanadeTracker(window_px=9, levels=2).roi(np.array([[300.0, 200.0], [340.0, 230.0]]), 640, 480)
+    x0, y0, x1, y1 = LucasKanadeTracker(window_px=9, levels=2, fb_threshold_px=1.0, agent_mask_dilate_px=2, use_agent_mask=True).roi(np.array([[300.0, 200.0], [340.0, 230.0]]), 640, 480)
     assert (x0 % 4, y0 % 4) == (0, 0) and x0 <= 300 - 68 and x1 >= 341 + 68 and (x1 - x0) * (y1 - y0) < 0.2 * 640 * 480

@@ -141,7 +141,7 @@ def test_online_dtw_and_sinkhorn_against_brute_force():
     rng = np.random.default_rng(1)
     demo = rng.normal(size=(6, 4, 2))
     xs = rng.normal(size=(5, 4, 2))
-    dtw = make_reward('dtw', demo)
+    dtw = make_reward('dtw', demo, epsilon=0.05, max_frames=100)
     c = np.linalg.norm(xs[:, None] - demo[None], axis=3).mean(axis=2)  # (T, H)
     D = np.full((6, 7), np.inf)
     D[0, 0] = 0
@@ -153,7 +153,7 @@ def test_online_dtw_and_sinkhorn_against_brute_force():
             D[t, j] = c[t, j] + prev
     for t in range(5):
         assert dtw.step(xs[t]) == pytest.approx(-c[t, int(np.argmin(D[t]))])
-    sk = make_reward('sinkhorn', demo, epsilon=0.05)
+    sk = make_reward('sinkhorn', demo, epsilon=0.05, max_frames=100)
     r = [sk.step(x) for x in xs]
     assert all(v <= 0 for v in r)
 
@@ -207,12 +207,12 @@ def test_sift_demo_features_are_cached_by_content(demo_frames):
     frames, _ = demo_frames
     demo_rgb, rollout_rgb = frames[0].rgb, frames[-1].rgb
     pts = np.array([[40.0, 40.0], [60.0, 50.0]], np.float32)
-    first = SiftMatcher().match(demo_rgb, pts, rollout_rgb)
-    again = SiftMatcher().match(demo_rgb.copy(), pts, rollout_rgb)  # another instance, an equal image
+    first = SiftMatcher(upscale_below_px=256).match(demo_rgb, pts, rollout_rgb)
+    again = SiftMatcher(upscale_below_px=256).match(demo_rgb.copy(), pts, rollout_rgb)  # another instance, an equal image
     assert len(SiftMatcher._demo_cache) == 1
     np.testing.assert_array_equal(first.points, again.points)
     np.testing.assert_array_equal(first.confidence, again.confidence)
     other = demo_rgb.copy()
     other[0, 0] ^= 1  # one pixel differs: not served from the cache
-    SiftMatcher().match(other, pts, rollout_rgb)
+    SiftMatcher(upscale_below_px=256).match(other, pts, rollout_rgb)
     assert len(SiftMatcher._demo_cache) == 2

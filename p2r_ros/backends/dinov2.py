@@ -191,7 +191,7 @@ class DinoV2Matcher:
 
     name = 'dinov2'
 
-    def __init__(self, model: Any, *, device: str = 'auto', short_side: int = 224, radius: int = 1,
+    def __init__(self, model: Any, *, device: str, short_side: int = 224, radius: int = 1,
                  temperature: float = 0.02) -> None:
         import torch
 

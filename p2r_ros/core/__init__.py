@@ -1,8 +1,24 @@
-"""The ROS-free core of Points2Reward: numpy in, numpy and floats out. Never imports rclpy."""
+"""The ROS-free core of Points2Reward: numpy in, numpy and floats out. Never imports rclpy.
 
-from p2r_ros.core.demo import prepare_demo, load_demo_npz, save_demo
-from p2r_ros.core.episode import EpisodeScorer, StartResult
-from p2r_ros.core.types import DemoTracks, EpisodeRecord, Frame
+The names below are loaded on first use, so that importing one submodule (as :mod:`p2r_ros.config`
+does for the backend registries) does not import the others.
+"""
 
-__all__ = ['DemoTracks', 'EpisodeRecord', 'EpisodeScorer', 'Frame', 'StartResult', 'load_demo_npz',
-           'prepare_demo', 'save_demo']
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_EXPORTS = {
+    'DemoTracks': 'types', 'EpisodeRecord': 'types', 'Frame': 'types',
+    'EpisodeScorer': 'episode', 'StartResult': 'episode',
+    'load_demo_npz': 'demo', 'prepare_demo': 'demo', 'save_demo': 'demo',
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        msg = f'module {__name__!r} has no attribute {name!r}'
+        raise AttributeError(msg)
+    return getattr(importlib.import_module(f'{__name__}.{_EXPORTS[name]}'), name)

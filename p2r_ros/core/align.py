@@ -179,6 +179,10 @@ def fit_translation2d(src: np.ndarray, dst: np.ndarray, *, threshold: float) -> 
     return Alignment('translation2d', np.eye(2), t, 1.0, inliers)
 
 
+#: The alignments by name; ``auto`` resolves to one of the others (:func:`resolve_alignment`).
+ALIGNMENTS = ('auto', 'none', 'translation2d', 'similarity3d')
+
+
 def identity(dims: int, n: int) -> Alignment:
     """The ``none`` alignment."""
     return Alignment('none', np.eye(dims), np.zeros(dims), 1.0, np.ones(n, dtype=bool))

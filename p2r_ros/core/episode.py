@@ -23,6 +23,9 @@ from p2r_ros.core.track import PointTracker, make_tracker
 from p2r_ros.core.types import DemoTracks, EpisodeRecord, Frame
 from p2r_ros.errors import EpisodeStateError, InputError
 
+#: ``point_dims``: auto (3-D when demo and rollout both have depth and intrinsics), 2d, or 3d.
+POINT_DIMS = ('auto', '2d', '3d')
+
 
 @dataclass
 class StartResult:
@@ -32,17 +35,17 @@ class StartResult:
         reward: the first frame's reward.
         matched_points: ``(n, 2)`` pixels in the rollout's first frame.
         confidence: ``(n,)`` match confidence in [0, 1].
-        aligned_points: ``(n, d)`` first-frame points after alignment (px or m).
         alignment: the fitted transform.
         dims: 2 or 3.
+        warnings: what the caller should tell the user (e.g. a rollout of another size than the demo).
     """
 
     reward: float
     matched_points: np.ndarray
     confidence: np.ndarray
-    aligned_points: np.ndarray
     alignment: Alignment
     dims: int
+    warnings: tuple[str, ...] = ()
 
 
 class EpisodeScorer:
@@ -91,10 +94,6 @@ class EpisodeScorer:
     def active(self) -> bool:
         return self._active
 
-    @property
-    def frames_scored(self) -> int:
-        return self._count
-
     def dims_for(self, frame: Frame) -> int:
         """The point dimension an episode starting on ``frame`` will use."""
         mode = self.config.point_dims
@@ -121,6 +120,7 @@ class EpisodeScorer:
             msg = ('the first frame\'s depth has no valid value (all NaN, zero or out of range); '
                    'check the depth stream, or use point_dims 2d')
             raise InputError(msg)
+        warnings = self._size_check(frame, dims)
         alignment_name = resolve_alignment(self.config.alignment, dims)
         demo_first = self.demo.tracks_2d[0]
         result = self.matcher.match(self.demo.first_rgb, demo_first, frame.rgb,
@@ -156,7 +156,19 @@ class EpisodeScorer:
         self.points_2d = matched.copy()
         self.visible = np.ones(len(matched), bool)
         reward = self._score(x0, frame.stamp_ns)
-        return StartResult(reward, matched, self._confidence, alignment.apply(x0), alignment, dims)
+        return StartResult(reward, matched, self._confidence, alignment, dims, warnings)
+
+    def _size_check(self, frame: Frame, dims: int) -> tuple[str, ...]:
+        """The warning for a rollout of another image size than the demo's: it is scored all the same."""
+        demo_h, demo_w = self.demo.first_rgb.shape[:2]
+        h, w = frame.size
+        if (h, w) == (demo_h, demo_w):
+            return ()
+        sizes = f'the rollout is {w}x{h} px and the demo {demo_w}x{demo_h} px: matching across sizes is less reliable'
+        if dims == 2:
+            return (f'{sizes}, and 2-D rewards are pixel distances on two scales; give the camera the demo\'s size, '
+                    'or score in 3-D (depth and camera_info)',)
+        return (f'{sizes} (3-D rewards are metres, comparable across sizes)',)
 
     def step(self, frame: Frame) -> float:
         """Track into ``frame`` and return its reward."""

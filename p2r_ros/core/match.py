@@ -95,7 +95,7 @@ class TemplateNCCMatcher:
 
     name = 'ncc'
 
-    def __init__(self, *, patch_px: int = 15, search_px: int = 6, margin_px: int = 6,
+    def __init__(self, *, patch_px: int, search_px: int, margin_px: int = 6,
                  scales: tuple[float, ...] = (0.8, 0.9, 1.0, 1.1, 1.25)) -> None:
         self.half = max(2, int(patch_px) // 2)
         self.search = int(search_px)
@@ -166,7 +166,7 @@ class SiftMatcher:
 
     name = 'sift'
 
-    def __init__(self, *, ratio: float = 0.8, neighbours: int = 12, upscale_below_px: int = 256) -> None:
+    def __init__(self, *, upscale_below_px: int, ratio: float = 0.8, neighbours: int = 12) -> None:
         self.ratio = ratio
         self.neighbours = neighbours
         self.upscale_below = upscale_below_px

@@ -134,7 +134,7 @@ class SinkhornOT:
 
     name = 'sinkhorn'
 
-    def __init__(self, demo: np.ndarray, *, epsilon: float = 0.05, max_frames: int = 5000, **_: object) -> None:
+    def __init__(self, demo: np.ndarray, *, epsilon: float, max_frames: int, **_: object) -> None:
         self.demo = demo
         self.epsilon = epsilon
         self.rows: deque[np.ndarray] = deque(maxlen=max_frames)
@@ -182,7 +182,7 @@ REWARD_CLASSES: dict[str, Callable[..., StepReward]] = {
 }
 
 
-def make_reward(name: str, demo: np.ndarray, *, epsilon: float = 0.05, max_frames: int = 5000) -> StepReward:
+def make_reward(name: str, demo: np.ndarray, *, epsilon: float, max_frames: int) -> StepReward:
     """A fresh incremental reward called ``name`` over demo tracks ``(H, n, d)``."""
     try:
         cls = REWARD_CLASSES[name]

@@ -143,11 +143,11 @@ class LucasKanadeTracker:
     def __init__(
         self,
         *,
-        window_px: int = 15,
-        levels: int = 3,
-        fb_threshold_px: float = 1.0,
-        agent_mask_dilate_px: int = 2,
-        use_agent_mask: bool = True,
+        window_px: int,
+        levels: int,
+        fb_threshold_px: float,
+        agent_mask_dilate_px: int,
+        use_agent_mask: bool,
         appearance_threshold: float = 0.5,
     ) -> None:
         self.window = (int(window_px), int(window_px))
