@@ -1,9 +1,11 @@
 """One source of truth for every tunable of p2r_ros.
 
 :data:`SCORER_PARAMETERS` lists the options of the reward pipeline (:class:`ScorerConfig`), and
-:data:`NODE_PARAMETERS` the options of the ROS node only. The node declares exactly these as ROS
+:data:`NODE_PARAMETERS` the options of the live node only. The node declares exactly these as ROS
 parameters (with description and range), the CLIs read the same names from the node's YAML
-file (``--config``), and a test checks that ``msg_docs/`` documents each of them.
+file (``--config``), and a test checks that ``msg_docs/`` documents each of them. The choice lists
+come from the registries of the backends (the factory tables of :mod:`p2r_ros.core`), so a backend
+added there is a valid choice here.
 """
 
 from __future__ import annotations
@@ -13,18 +15,28 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
+from p2r_ros.backends.dinov2 import ARCHS as DINOV2_ARCHS
+from p2r_ros.core.align import ALIGNMENTS
+from p2r_ros.core.episode import POINT_DIMS
+from p2r_ros.core.match import MATCHER_FACTORIES
+from p2r_ros.core.reward import REWARD_CLASSES
+from p2r_ros.core.track import TRACKER_FACTORIES
 from p2r_ros.errors import ConfigError
 
-TRACKERS = ('lk', 'cotracker')
-MATCHERS = ('ncc', 'sift', 'aliked', 'disk', 'dinov2')
-ALIGNMENTS = ('auto', 'none', 'translation2d', 'similarity3d')
-REWARDS = ('goal_distance', 'goal_distance_delta', 'dtw', 'sinkhorn', 'hudor')
-POINT_DIMS = ('auto', '2d', '3d')
+TRACKERS = tuple(TRACKER_FACTORIES)
+MATCHERS = tuple(MATCHER_FACTORIES)
+REWARDS = tuple(REWARD_CLASSES)
+#: When a change made at run time (``ros2 param set``) takes effect.
+NOW, NEXT_EPISODE = 'now', 'next_episode'
 
 
 @dataclass(frozen=True)
 class ParamSpec:
-    """A tunable: its name, default, meaning, and the range or choices it may take."""
+    """A tunable: its name, default, meaning, the range or choices it may take, and when a change applies.
+
+    ``applies``: :data:`NOW`, or :data:`NEXT_EPISODE` (a change made while an episode runs waits for its end;
+    one made between episodes applies before the next starts).
+    """
 
     name: str
     default: Any
@@ -33,6 +45,7 @@ class ParamSpec:
     low: float | None = None
     high: float | None = None
     unit: str = ''
+    applies: str = NEXT_EPISODE
 
     @property
     def kind(self) -> type:
@@ -126,7 +139,7 @@ SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
               'the mean cost.', low=1e-4, high=10.0),
     ParamSpec('device', 'auto', 'Torch device of learned backends: auto, cpu or cuda[:N].'),
     ParamSpec('dinov2_arch', 'vits14', 'DINOv2 architecture of the dinov2 matcher.',
-              choices=('vits14', 'vitb14', 'vitl14', 'vitg14')),
+              choices=tuple(DINOV2_ARCHS)),
     ParamSpec('dinov2_checkpoint', '', 'Path to an official DINOv2 checkpoint (dinov2_vits14_pretrain.pth); '
               'empty looks in the torch hub cache.'),
     ParamSpec('cotracker_repo', '', 'Local clone of facebookresearch/co-tracker used through torch.hub.'),
@@ -134,7 +147,8 @@ SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
 )
 
 NODE_PARAMETERS: tuple[ParamSpec, ...] = (
-    ParamSpec('demo_path', '', 'Demo to load at start-up: a prepared .npz, a rosbag2 bag or a video file.'),
+    ParamSpec('demo_path', '', 'Demo: a prepared .npz, a rosbag2 bag or a video file. A new path is checked before '
+              'the change is accepted; the demo in use stays until the new one is ready.'),
     ParamSpec('demo_color_topic', '/camera/color/image_raw', 'Colour topic when demo_path is a bag.'),
     ParamSpec('demo_depth_topic', '/camera/depth/image_raw', 'Depth topic when demo_path is a bag ("" for '
               'none).'),
@@ -142,19 +156,24 @@ NODE_PARAMETERS: tuple[ParamSpec, ...] = (
               'a bag.'),
     ParamSpec('demo_agent_mask_topic', '/camera/agent_mask', 'Agent mask topic when demo_path is a bag '
               '("" for none).'),
-    ParamSpec('use_depth', True, 'Subscribe to depth/image_raw and pair it with colour.'),
-    ParamSpec('use_agent_mask_topic', True, 'Subscribe to agent_mask and pair it with colour.'),
+    ParamSpec('use_depth', True, 'Subscribe to depth/image_raw and pair it with colour (not with point_dims 2d, '
+              'which never reads depth). agent_mask is subscribed only while agent_occlusion is on with the lk '
+              'tracker, the one user of a rollout mask.'),
     ParamSpec('sync_tolerance_s', 0.02, 'Largest stamp difference at which depth and mask pair with a '
-              'colour image.', low=0.0, high=10.0, unit='s'),
-    ParamSpec('sync_timeout_s', 0.5, 'How long a colour image waits for its depth and mask before it is '
-              'dropped.', low=0.0, high=60.0, unit='s'),
-    ParamSpec('max_frame_age_s', 1.0, 'An episode starts only on a frame received at most this long ago.',
-              low=0.01, high=3600.0, unit='s'),
+              'colour image.', low=0.0, high=10.0, unit='s', applies=NOW),
+    ParamSpec('sync_timeout_s', 0.5, 'How long a colour image waits for its depth, mask and camera_info before it '
+              'is dropped.', low=0.0, high=60.0, unit='s', applies=NOW),
+    ParamSpec('max_frame_age_s', 1.0, '~/start_episode starts on the newest frame when it arrived at most this '
+              'long ago (and after the last episode ended); otherwise the episode is armed and starts on the '
+              'next frame.', low=0.01, high=3600.0, unit='s', applies=NOW),
+    ParamSpec('start_timeout_s', 10.0, 'How long an armed episode waits for a frame it can start on before it is '
+              'cancelled.', low=0.1, high=3600.0, unit='s', applies=NOW),
     ParamSpec('frame_queue_size', 4, 'Frames waiting for the worker thread; newer frames push out older '
               'ones, which are counted as dropped. A few frames of slack absorb scheduling jitter (each '
-              'dropped frame is a step without a reward); 1 keeps only the newest.', low=1, high=1000),
-    ParamSpec('publish_debug_image', False, 'Publish ~/debug_image with matched and tracked points.'),
-    ParamSpec('diagnostics_period_s', 1.0, 'Period of /diagnostics.', low=0.1, high=60.0, unit='s'),
+              'dropped frame is a step without a reward); 1 keeps only the newest.', low=1, high=1000,
+              applies=NOW),
+    ParamSpec('publish_debug_image', False, 'Publish ~/debug_image with matched and tracked points.', applies=NOW),
+    ParamSpec('diagnostics_period_s', 1.0, 'Period of /diagnostics.', low=0.1, high=60.0, unit='s', applies=NOW),
 )
 
 

@@ -46,7 +46,7 @@ def test_node_declares_exactly_the_documented_parameters():
     try:
         node = RewardNode(context=ctx)
         builtin = {'use_sim_time', 'start_type_description_service'}  # rclpy's own
-        declared = set(node._parameters) - builtin
+        declared = set(node.list_parameters([], 0).names) - builtin
         documented = set(re.findall(r'^\| `([a-z0-9_]+)` \|', (DOCS / 'parameters.md').read_text(), re.M))
         assert declared == documented
         for name in declared:
@@ -58,7 +58,7 @@ def test_node_declares_exactly_the_documented_parameters():
 
 def test_config_yaml_holds_every_parameter_with_its_default():
     data = yaml.safe_load((ROOT / 'config' / 'p2r_reward.yaml').read_text())
-    params = data['p2r_reward']['ros__parameters']
+    params = data['/**']['ros__parameters']  # any namespace and node name
     assert set(params) == {s.name for s in SCORER_PARAMETERS + NODE_PARAMETERS}
     for spec in SCORER_PARAMETERS + NODE_PARAMETERS:
         assert params[spec.name] == spec.default, spec.name

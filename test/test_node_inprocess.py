@@ -1,4 +1,10 @@
-"""The node in-process (private rclpy Context): every bad call answers success=false with a message."""
+"""The node in-process (private rclpy Context), driven as a ROS user drives it.
+
+The ``ros2`` CLI verbs are made here through the calls they make: ``ros2 service call`` is a Trigger
+call, ``ros2 param set/dump/load/describe`` are calls of the node's rcl_interfaces parameter services,
+``ros2 topic echo --once`` is a subscriber that joins late. Every bad call answers success=false with
+a message, and the node keeps running.
+"""
 
 from __future__ import annotations
 
@@ -7,19 +13,27 @@ import time
 import numpy as np
 import pytest
 import rclpy
-from conftest import BAGS
+from conftest import BAGS, ROOT
+from rcl_interfaces.msg import ParameterType
+from rcl_interfaces.srv import DescribeParameters, GetParameters, ListParameters, SetParameters
 from rclpy.executors import SingleThreadedExecutor
-from rclpy.parameter import Parameter
+from rclpy.parameter import Parameter, parameter_value_to_python
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosmsgs import camera_info, image
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Float32
 from std_srvs.srv import Trigger
 
-from p2r_ros.config import scorer_config
+from p2r_ros.config import ALL_SPECS, NOW, scorer_config
 from p2r_ros.core.demo import save_demo
 from p2r_ros.io.bag import read_frames
 from p2r_ros.io.demo_source import load_demo
 from p2r_ros.node import RewardNode
+
+CAMERA = {'color/image_raw': '/camera/color/image_raw', 'depth/image_raw': '/camera/depth/image_raw',
+          'color/camera_info': '/camera/color/camera_info', 'agent_mask': '/camera/agent_mask'}
+REMAPS = [x for a, b in CAMERA.items() for x in ('-r', f'{a}:={b}')]
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 @pytest.fixture(scope='module')
@@ -35,27 +49,28 @@ def rollout():
 
 
 class Harness:
-    def __init__(self, demo_path, **params):
+    """The node and a peer node (the user) in one executor; the peer's topics are the node's remapped ones."""
+
+    def __init__(self, demo_path, *, namespace='', ros_args=(), **params):
         self.ctx = rclpy.Context()
-        rclpy.init(context=self.ctx)
-        overrides = [Parameter('demo_path', value=str(demo_path))]
-        overrides += [Parameter(k, value=v) for k, v in params.items()]
+        rclpy.init(context=self.ctx, args=['test', '--ros-args', *REMAPS, *ros_args])
+        overrides = [Parameter('demo_path', value=str(demo_path))] + [Parameter(k, value=v) for k, v in params.items()]
         self.node = RewardNode(context=self.ctx, parameter_overrides=overrides)
-        self.peer = rclpy.create_node('peer', context=self.ctx)
+        self.peer = rclpy.create_node('peer', context=self.ctx, use_global_arguments=False)
         self.ex = SingleThreadedExecutor(context=self.ctx)
         self.ex.add_node(self.node)
         self.ex.add_node(self.peer)
-        self.pub_rgb = self.peer.create_publisher(Image, 'color/image_raw', 10)
-        self.pub_depth = self.peer.create_publisher(Image, 'depth/image_raw', 10)
-        self.pub_mask = self.peer.create_publisher(Image, 'agent_mask', 10)
-        self.pub_info = self.peer.create_publisher(CameraInfo, 'color/camera_info', 10)
-        self.rewards, self.returns = [], []
-        self.peer.create_subscription(Float32, '/p2r_reward/reward', lambda m: self.rewards.append(m.data), 100)
-        self.peer.create_subscription(Float32, '/p2r_reward/episode_return', lambda m: self.returns.append(m.data), 10)
-        self.start = self.peer.create_client(Trigger, '/p2r_reward/start_episode')
-        self.end = self.peer.create_client(Trigger, '/p2r_reward/end_episode')
+        self.pub_rgb = self.peer.create_publisher(Image, CAMERA['color/image_raw'], 10)
+        self.pub_depth = self.peer.create_publisher(Image, CAMERA['depth/image_raw'], 10)
+        self.pub_mask = self.peer.create_publisher(Image, CAMERA['agent_mask'], 10)
+        self.pub_info = self.peer.create_publisher(CameraInfo, CAMERA['color/camera_info'], 10)
+        self.ns = self.node.get_fully_qualified_name()
+        self.rewards = []
+        self.peer.create_subscription(Float32, f'{self.ns}/reward', lambda m: self.rewards.append(m.data), 100)
+        self.start = self.peer.create_client(Trigger, f'{self.ns}/start_episode')
+        self.end = self.peer.create_client(Trigger, f'{self.ns}/end_episode')
         self.spin_until(lambda: self.start.service_is_ready() and self.end.service_is_ready())
-        self.spin_until(lambda: self.node.demo_status != 'loading', timeout=20)
+        self.spin_until(lambda: self.node.pipeline.demo_status != 'loading', timeout=20)
 
     def spin_until(self, cond, timeout=10.0):
         deadline = time.monotonic() + timeout
@@ -68,12 +83,25 @@ class Harness:
         while time.monotonic() < deadline:
             self.ex.spin_once(timeout_sec=0.02)
 
-    def call(self, client):
-        fut = client.call_async(Trigger.Request())
+    def call(self, client, request=None):
+        fut = client.call_async(request if request is not None else client.srv_type.Request())
         self.spin_until(fut.done)
         return fut.result()
 
-    def send(self, frame, *, info=True, depth=True, mask=True, rgb_encoding='rgb8', stamp=None):
+    def service(self, srv_type, name, **fields):
+        client = self.peer.create_client(srv_type, f'{self.ns}/{name}')
+        assert client.wait_for_service(timeout_sec=5)
+        try:
+            return self.call(client, srv_type.Request(**fields))
+        finally:
+            self.peer.destroy_client(client)
+
+    def param_set(self, **values):
+        """``ros2 param set`` (one call per name, as the CLI makes it)."""
+        params = [Parameter(k, value=v).to_parameter_msg() for k, v in values.items()]
+        return self.service(SetParameters, 'set_parameters', parameters=params).results
+
+    def send(self, frame, *, info=True, depth=True, rgb_encoding='rgb8', stamp=None):
         stamp = frame.stamp_ns if stamp is None else stamp
         h, w = frame.rgb.shape[:2]
         if info:
@@ -82,12 +110,9 @@ class Harness:
         self.pub_rgb.publish(image(rgb, rgb_encoding, stamp))
         if depth:
             self.pub_depth.publish(image(frame.depth, '32FC1', stamp))
-        if mask:
-            self.pub_mask.publish(image(frame.agent_mask, 'mono8', stamp))
 
-    def wait_frames(self, n):
-        self.spin_until(lambda: self.node.counters['frames_in'] >= n and self.node._latest is not None
-                        and not self.node._queue)
+    def wait_paired(self, n):
+        self.spin_until(lambda: self.node.pipeline.counters.frames_paired >= n)
 
     def close(self):
         self.node.destroy_node()
@@ -102,20 +127,26 @@ def harness(demo_npz):
     h.close()
 
 
-def test_episode_publishes_one_reward_per_frame(harness, rollout):
-    h = harness
-    h.send(rollout[0])
-    h.wait_frames(1)
+def _play(h, frames):
+    h.send(frames[0])
+    h.wait_paired(1)
     r = h.call(h.start)
     assert r.success, r.message
-    for f in rollout[1:]:
+    for f in frames[1:]:
         h.send(f)
         h.spin_for(0.03)
-    h.wait_frames(len(rollout))
+    h.spin_until(lambda: len(h.rewards) >= len(frames))
+
+
+def test_episode_publishes_one_reward_per_frame_and_a_latched_return(harness, rollout):
+    h = harness
+    _play(h, rollout)
     r = h.call(h.end)
     assert r.success and 'over 12 frames' in r.message, r.message
-    h.spin_until(lambda: len(h.returns) == 1 and len(h.rewards) == 12)
-    assert h.returns[0] == pytest.approx(np.mean(h.rewards), abs=1e-6)
+    late = []  # ``ros2 topic echo --once`` a moment after the end
+    h.peer.create_subscription(Float32, f'{h.ns}/episode_return', lambda m: late.append(m.data), LATCHED)
+    h.spin_until(lambda: late)
+    assert late[0] == pytest.approx(np.mean(h.rewards), abs=1e-6)
 
 
 def test_end_without_start(harness):
@@ -123,32 +154,75 @@ def test_end_without_start(harness):
     assert not r.success and r.message == 'no episode is running; call ~/start_episode first'
 
 
-def test_start_before_any_frame(harness):
-    r = harness.call(harness.start)
-    assert not r.success and r.message.startswith('no camera frame received yet on color/image_raw')
+def test_start_before_any_frame_arms_and_names_the_resolved_topics(harness, rollout):
+    h = harness
+    r = h.call(h.start)
+    assert r.success and r.message.startswith(
+        'episode armed: no frame received yet on /camera/color/image_raw (with /camera/depth/image_raw); '
+        'it starts on the next frame'), r.message
+    _next = [f for f in rollout[:3]]
+    for f in _next:
+        h.send(f)
+        h.spin_for(0.05)
+    h.spin_until(lambda: len(h.rewards) == 3)  # the armed start took the first frame
+    assert h.call(h.end).message.endswith('over 3 frames')
+
+
+def test_a_typed_start_during_a_hold_arms_for_the_next_frame(demo_npz, rollout):
+    """``p2r-play --hold-first`` and a ``ros2 service call`` that takes longer than max_frame_age_s."""
+    h = Harness(demo_npz, max_frame_age_s=0.2)
+    try:
+        h.send(rollout[0])
+        h.wait_paired(1)
+        h.spin_for(0.4)
+        r = h.call(h.start)
+        assert r.success and 'arrived 0.' in r.message and 'more than max_frame_age_s = 0.2 s' in r.message
+        for f in rollout[1:4]:
+            h.send(f)
+            h.spin_for(0.05)
+        h.spin_until(lambda: len(h.rewards) == 3)
+        assert h.call(h.end).success
+    finally:
+        h.close()
 
 
 def test_start_twice(harness, rollout):
     harness.send(rollout[0])
-    harness.wait_frames(1)
+    harness.wait_paired(1)
     assert harness.call(harness.start).success
     r = harness.call(harness.start)
     assert not r.success and 'already running' in r.message
     assert harness.call(harness.end).success
 
 
-def test_start_before_camera_info(harness, rollout):
+def test_start_after_an_end_with_frames_arriving(harness, rollout):
+    h = harness
+    _play(h, rollout[:3])
+    assert h.call(h.end).success
+    r = h.call(h.start)
+    assert 'no frame on /camera/color/image_raw since the last episode ended' in r.message
+    assert not h.call(h.end).success  # cancels the armed start
+    h.send(rollout[3])
+    h.wait_paired(4)
+    assert h.call(h.start).message.startswith('episode started on the frame stamped'), 'frames arrive: start at once'
+    assert h.call(h.end).success
+
+
+def test_frames_without_camera_info_are_named(harness, rollout):
     harness.send(rollout[0], info=False)
-    harness.wait_frames(1)
+    harness.spin_for(0.8)  # longer than sync_timeout_s
     r = harness.call(harness.start)
-    assert not r.success and 'no camera_info has been received on color/camera_info' in r.message
+    assert r.success and 'images arrive on /camera/color/image_raw but none was paired' in r.message
+    assert '1 no camera info' in r.message, r.message
 
 
-def test_2d_starts_without_camera_info(demo_npz, rollout):
-    h = Harness(demo_npz, point_dims='2d')  # 2-D points do not lift with depth: no intrinsics needed
+def test_2d_needs_neither_depth_nor_camera_info(demo_npz, rollout):
+    h = Harness(demo_npz, point_dims='2d')
     try:
-        h.send(rollout[0], info=False)
-        h.wait_frames(1)
+        h.spin_for(0.2)
+        assert h.peer.count_subscribers(CAMERA['depth/image_raw']) == 0
+        h.send(rollout[0], info=False, depth=False)
+        h.wait_paired(1)
         r = h.call(h.start)
         assert r.success and '2-D' in r.message, r.message
         assert h.call(h.end).success
@@ -156,19 +230,30 @@ def test_2d_starts_without_camera_info(demo_npz, rollout):
         h.close()
 
 
+def test_an_rgbd_camera_without_a_mask_topic(harness, rollout):
+    """Defaults, a plain RGB-D camera: agent_mask is not subscribed, and episodes start."""
+    h = harness
+    h.spin_for(0.2)
+    assert h.peer.count_subscribers(CAMERA['agent_mask']) == 0
+    assert h.peer.count_subscribers(CAMERA['depth/image_raw']) == 1
+    _play(h, rollout[:3])
+    assert h.call(h.end).success
+    assert all(res.successful for res in h.param_set(agent_occlusion=True))  # the one user of a rollout mask
+    h.spin_until(lambda: h.peer.count_subscribers(CAMERA['agent_mask']) == 1)
+
+
 def test_wrong_colour_encoding(harness, rollout):
     harness.send(rollout[0], rgb_encoding='32FC1')
-    harness.wait_frames(1)
+    harness.wait_paired(1)
     r = harness.call(harness.start)
-    assert not r.success and "color/image_raw has encoding '32FC1', expected one of rgb8" in r.message
+    assert not r.success and "/camera/color/image_raw has encoding '32FC1', expected one of rgb8" in r.message
 
 
 def test_nan_depth(harness, rollout):
     f = rollout[0]
-    bad = type(f)(rgb=f.rgb, depth=np.full_like(f.depth, np.nan), K=f.K, agent_mask=f.agent_mask,
-                  stamp_ns=f.stamp_ns)
+    bad = type(f)(rgb=f.rgb, depth=np.full_like(f.depth, np.nan), K=f.K, agent_mask=f.agent_mask, stamp_ns=f.stamp_ns)
     harness.send(bad)
-    harness.wait_frames(1)
+    harness.wait_paired(1)
     r = harness.call(harness.start)
     assert not r.success and 'depth has no valid value' in r.message
 
@@ -176,46 +261,108 @@ def test_nan_depth(harness, rollout):
 def test_frame_size_change_mid_episode(harness, rollout):
     h = harness
     h.send(rollout[0])
-    h.wait_frames(1)
+    h.wait_paired(1)
     assert h.call(h.start).success
     f = rollout[1]
     small = type(f)(rgb=np.ascontiguousarray(f.rgb[:64, :64]), depth=np.ascontiguousarray(f.depth[:64, :64]),
-                    K=f.K, agent_mask=np.ascontiguousarray(f.agent_mask[:64, :64]), stamp_ns=f.stamp_ns)
+                    K=f.K, agent_mask=None, stamp_ns=f.stamp_ns)
     h.send(small)
     h.send(rollout[2])
-    h.wait_frames(3)
+    h.spin_until(lambda: len(h.rewards) == 2 and h.node.pipeline.counters.rejected['frame'] == 1)
     r = h.call(h.end)
     assert r.success and '1 frame(s) were rejected' in r.message and 'frame size changed' in r.message
-    assert h.node.counters['frames_rejected'] == 1
-    h.spin_until(lambda: len(h.rewards) == 2)  # start frame + the good frame
 
 
-def test_demo_change_refused_mid_episode(harness, rollout, demo_npz):
+def test_param_set_takes_effect(harness, rollout):
+    """``ros2 param set /p2r_reward max_frame_age_s 3600.0``: the next start honours it."""
     h = harness
     h.send(rollout[0])
-    h.wait_frames(1)
-    assert h.call(h.start).success
-    res = h.node.set_parameters([Parameter('demo_path', value=str(demo_npz))])
-    assert not res[0].successful and 'episode is running' in res[0].reason
-    res = h.node.set_parameters([Parameter('grid_size', value=1)])
-    assert not res[0].successful and 'grid_size' in res[0].reason
+    h.wait_paired(1)
+    h.spin_for(1.2)  # older than the default max_frame_age_s
+    [res] = h.param_set(max_frame_age_s=3600.0)
+    assert res.successful
+    assert h.call(h.start).message.startswith('episode started on the frame stamped 1.000 s')
     assert h.call(h.end).success
 
 
-def test_demo_that_failed_to_load(tmp_path):
-    h = Harness(tmp_path / 'missing.npz')
+def test_param_set_during_an_episode_applies_at_the_next(harness, rollout):
+    h = harness
+    _play(h, rollout[:2])
+    loads = h.node.pipeline.counters.demo_loads
+    [res] = h.param_set(grid_size=20)
+    assert res.successful
+    [bad] = h.param_set(grid_size=1)
+    assert not bad.successful and 'grid_size' in bad.reason
+    h.spin_for(0.2)
+    assert h.node.pipeline.counters.demo_loads == loads and h.node.pipeline.episode_state == 'running'
+    assert h.call(h.end).success
+    h.spin_until(lambda: h.node.pipeline.counters.demo_loads == loads + 1)
+
+
+def test_param_set_of_a_bad_demo_path_is_refused_and_the_demo_stays(harness, rollout, tmp_path):
+    h = harness
+    [res] = h.param_set(demo_path=str(tmp_path / 'nonexistent.npz'))
+    assert not res.successful and 'does not exist' in res.reason
+    h.send(rollout[0])
+    h.wait_paired(1)
+    assert h.call(h.start).success
+
+
+def test_describe_dump_and_load(harness):
+    """``ros2 param describe``, then ``ros2 param load`` of the node's own ``ros2 param dump``: every
+    p2r_ros parameter succeeds and no demo reloads; a load that changes several reloads it once."""
+    h = harness
+    names = list(ALL_SPECS)
+    described = h.service(DescribeParameters, 'describe_parameters', names=names).descriptors
+    for d in described:
+        assert d.description and not d.read_only, d.name
+        assert ('takes effect at the next episode' in d.description) == (ALL_SPECS[d.name].applies != NOW), d.name
+    listed = h.service(ListParameters, 'list_parameters').result.names
+    assert set(names) <= set(listed)
+    ours = [n for n in listed if n in ALL_SPECS or n == 'use_sim_time']
+    values = h.service(GetParameters, 'get_parameters', names=ours).values
+    dump = {n: parameter_value_to_python(v) for n, v in zip(ours, values)}
+    loads = h.node.pipeline.counters.demo_loads
+    results = h.param_set(**dump)
+    assert [r.reason for r in results if not r.successful] == []
+    changed = dict(dump, grid_size=20, lk_levels=3, min_motion_px=3.0, sync_timeout_s=0.4)
+    assert all(r.successful for r in h.param_set(**changed))
+    h.spin_for(0.3)
+    assert h.node.pipeline.counters.demo_loads == loads + 1
+    assert described[names.index('tracker')].additional_constraints == 'one of: lk, cotracker'
+    assert described[names.index('grid_size')].integer_range[0].to_value == 100
+    assert described[names.index('sync_tolerance_s')].type == ParameterType.PARAMETER_DOUBLE
+
+
+def test_shipped_config_applies_under_a_namespace(demo_npz, tmp_path):
+    """``--params-file config/p2r_reward.yaml -r __ns:=/robot1``: the file is keyed ``/**``."""
+    text = (ROOT / 'config' / 'p2r_reward.yaml').read_text().replace('    grid_size: 32', '    grid_size: 24')
+    params = tmp_path / 'p2r_reward.yaml'
+    params.write_text(text)
+    h = Harness(demo_npz, ros_args=('--params-file', str(params), '-r', '__ns:=/robot1'))
     try:
-        assert h.node.demo_status == 'failed'
-        r = h.call(h.start)
-        assert not r.success and r.message.startswith('the demo failed to load: prepared demo')
-        assert 'p2r-demo prepare' in r.message
+        assert h.ns == '/robot1/p2r_reward'
+        assert h.node.get_parameter('grid_size').value == 24
     finally:
         h.close()
+
+
+def test_qos_of_the_publications(harness):
+    from p2r_ros.node import QOS
+
+    h = harness
+    h.spin_for(0.2)
+    for name in ('~/reward', '~/episode_return', '/diagnostics'):
+        topic = name.replace('~', h.ns)
+        [info] = [i for i in h.peer.get_publishers_info_by_topic(topic) if i.node_name == 'p2r_reward']
+        assert info.qos_profile.durability == QOS[name].durability, name
+        assert info.qos_profile.reliability == QOS[name].reliability, name
+    assert QOS['~/episode_return'].depth == 1 and QOS['~/episode_return'].durability == DurabilityPolicy.TRANSIENT_LOCAL
 
 
 def test_demo_from_bag_loads_in_background():
     h = Harness(BAGS / 'drawer-open-v3' / 'demo_00')
     try:
-        assert h.node.demo_status == 'ready', h.node.demo_error
+        assert h.node.pipeline.demo_status == 'ready', h.node.pipeline.demo_error
     finally:
         h.close()

@@ -9,7 +9,42 @@ from p2r_ros.core.demo import load_demo_npz, prepare_demo
 from p2r_ros.core.types import DemoTracks, Frame
 from p2r_ros.errors import BagError, DemoError
 from p2r_ros.io.bag import BagFrameReader, BagTopics, is_bag, source_hash
-from p2r_ros.io.video import is_video, read_video
+from p2r_ros.io.video import is_video, iter_video, read_video
+
+_NOT_A_DEMO = 'pass a prepared .npz, a rosbag2 bag directory or a video file'
+
+
+def check_demo_source(path: str | Path, topics: BagTopics = BagTopics()) -> None:
+    """Raise :class:`DemoError` when ``path`` cannot be a demo; quick (nothing is prepared).
+
+    A ``.npz`` is loaded (so its arrays are checked); a bag is opened and must hold the colour topic; a
+    video must give a first frame. What preparing a bag or a video finds later is reported then.
+    """
+    p = Path(path)
+    if p.suffix == '.npz':
+        load_demo_npz(p)
+        return
+    if not p.exists():
+        msg = f'demo {p} does not exist; {_NOT_A_DEMO}'
+        raise DemoError(msg)
+    if is_bag(p):
+        try:
+            with BagFrameReader(p, topics) as reader:
+                names = reader.topic_names
+        except BagError as err:
+            msg = f'demo bag unusable: {err}'
+            raise DemoError(msg) from err
+        if topics.color not in names:
+            msg = (f'demo bag {p} has no topic {topics.color} (it has {", ".join(names) or "none"}); set '
+                   'demo_color_topic')
+            raise DemoError(msg)
+    elif is_video(p):
+        if next(iter_video(p, max_frames=1), None) is None:
+            msg = f'video {p} has no frames'
+            raise DemoError(msg)
+    else:
+        msg = f'demo {p} is neither a .npz, a rosbag2 bag (directory with metadata.yaml, or .mcap) nor a video'
+        raise DemoError(msg)
 
 
 def read_demo_frames(path: str | Path, topics: BagTopics = BagTopics(), *,
@@ -17,7 +52,7 @@ def read_demo_frames(path: str | Path, topics: BagTopics = BagTopics(), *,
     """Frames of a demo bag or video, and the problems met reading them."""
     p = Path(path)
     if not p.exists():
-        msg = f'demo {p} does not exist; pass a prepared .npz, a rosbag2 bag directory or a video file'
+        msg = f'demo {p} does not exist; {_NOT_A_DEMO}'
         raise DemoError(msg)
     if is_bag(p):
         try:

@@ -1,0 +1,342 @@
+"""The live pipeline without ROS: pairing, queue, drops and rejections, the episode's states, parameters.
+
+The worker is driven by hand (``threaded=False``: :meth:`process_queued`) and time by a fake clock, so
+every count here is exact.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import BAGS
+
+from p2r_ros.config import scorer_config
+from p2r_ros.core import EpisodeScorer, load_demo_npz, save_demo
+from p2r_ros.errors import DemoError
+from p2r_ros.io.bag import read_frames
+from p2r_ros.io.demo_source import load_demo
+from p2r_ros.live import LivePipeline, Topics
+
+S = 1_000_000_000
+TOPICS = Topics('/camera/color/image_raw', '/camera/depth/image_raw', '/camera/color/camera_info', '/camera/agent_mask')
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.ns = 1000 * S
+
+    def __call__(self) -> int:
+        return self.ns
+
+    def advance(self, seconds: float) -> None:
+        self.ns += int(seconds * S)
+
+
+class Sink:
+    def __init__(self) -> None:
+        self.rewards, self.returns, self.lines = [], [], []
+
+    def reward(self, scored):
+        self.rewards.append(scored)
+
+    def episode_return(self, value):
+        self.returns.append(value)
+
+    def log(self, level, text):
+        self.lines.append((level, text))
+
+
+@pytest.fixture(scope='module')
+def demo_npz(tmp_path_factory):
+    path = tmp_path_factory.mktemp('live') / 'demo.npz'
+    return save_demo(load_demo(BAGS / 'drawer-open-v3' / 'demo_00', scorer_config()), path)
+
+
+@pytest.fixture(scope='module')
+def rollout():
+    return read_frames(BAGS / 'drawer-open-v3' / 'rollout_000')
+
+
+class Rig:
+    def __init__(self, demo_npz, **values):
+        self.clock, self.sink = Clock(), Sink()
+        self.p = LivePipeline({'demo_path': str(demo_npz), **values}, topics=TOPICS, sink=self.sink,
+                              clock=self.clock, threaded=False)
+        assert self.p.wait_for_demo(), self.p.demo_error
+
+    def send(self, frame, *, depth=True, info=True, stamp=None, rgb=None):
+        stamp = frame.stamp_ns if stamp is None else stamp
+        if info:
+            self.p.camera_info(frame.K)
+        self.p.push('color', frame.rgb if rgb is None else rgb, stamp)
+        if depth:
+            self.p.push('depth', frame.depth, stamp)
+
+    def close(self):
+        self.p.close()
+
+
+@pytest.fixture
+def rig(demo_npz):
+    r = Rig(demo_npz)
+    yield r
+    r.close()
+
+
+def test_rewards_equal_the_offline_scorer(rig, rollout):
+    rig.send(rollout[0])
+    assert rig.p.start_episode().message.startswith('episode started on the frame stamped 1.000 s')
+    for f in rollout[1:]:
+        rig.send(f)
+        rig.p.process_queued()
+    answer = rig.p.end_episode()
+    assert answer.success and answer.message.endswith(f'over {len(rollout)} frames'), answer.message
+    offline = EpisodeScorer(load_demo_npz(rig.p.values['demo_path']), scorer_config()).score(rollout)
+    assert [s.reward for s in rig.sink.rewards] == list(offline.rewards)
+    assert rig.sink.returns == [offline.episode_return]
+
+
+def test_a_full_queue_drops_the_oldest_and_the_end_says_so(rig, rollout):
+    rig.send(rollout[0])
+    assert rig.p.start_episode().success
+    for f in rollout[1:7]:  # six frames while the worker is busy: a queue of 4 drops two
+        rig.send(f)
+    assert rig.p.counters.dropped['queue_full'] == 2
+    assert rig.p.process_queued() == 4
+    answer = rig.p.end_episode()
+    assert 'over 5 frames' in answer.message and '2 frame(s) were dropped (2 queue full)' in answer.message
+    assert [s.stamp_ns for s in rig.sink.rewards] == [rollout[i].stamp_ns for i in (0, 3, 4, 5, 6)]
+
+
+def test_queue_size_applies_at_once(rig, rollout):
+    assert rig.p.check({'frame_queue_size': 1}) == ''
+    assert rig.p.apply({'frame_queue_size': 1}) == []  # nothing to wait for
+    rig.send(rollout[0])
+    rig.p.start_episode()
+    for f in rollout[1:4]:
+        rig.send(f)
+    assert rig.p.counters.dropped['queue_full'] == 2 and rig.p.process_queued() == 1
+
+
+def test_colour_without_depth_is_dropped_by_cause(rig, rollout):
+    for f in rollout[:3]:
+        rig.send(f, depth=False)
+    rig.p.push('depth', rollout[3].depth, rollout[3].stamp_ns)  # later: none within the tolerance for the three
+    assert rig.p.counters.dropped['unpaired_depth'] == 3 and rig.p.counters.frames_paired == 0
+    answer = rig.p.start_episode()
+    assert answer.success and answer.message.startswith(
+        'episode armed: images arrive on /camera/color/image_raw but none was paired (with /camera/depth/image_raw) '
+        '(dropped so far: 3 unpaired depth)'), answer.message
+
+
+def test_pairing_timeout_without_camera_info(rig, rollout):
+    rig.send(rollout[0], info=False)
+    rig.clock.advance(0.6)
+    rig.p.tick()
+    assert rig.p.counters.dropped['no_camera_info'] == 1
+
+
+def test_undecodable_messages_are_rejected_and_named(rig, rollout):
+    rig.p.push('color', b'\x07\x07\x00\x00garbage')
+    assert rig.p.counters.rejected['message'] == 1
+    answer = rig.p.start_episode()
+    assert 'last problem: message dropped' in answer.message and '(0.0 s ago)' in answer.message
+    assert rig.sink.lines[-1][0] == 'warn'
+
+
+def test_a_frame_the_scorer_refuses_is_counted_and_named_at_the_end(rig, rollout):
+    rig.send(rollout[0])
+    rig.p.start_episode()
+    small = rollout[1]
+    rig.p.camera_info(small.K)
+    rig.p.push('color', np.ascontiguousarray(small.rgb[:64, :64]), small.stamp_ns)
+    rig.p.push('depth', np.ascontiguousarray(small.depth[:64, :64]), small.stamp_ns)
+    rig.send(rollout[2])
+    rig.p.process_queued()
+    answer = rig.p.end_episode()
+    assert '1 frame(s) were rejected (last: frame size changed from 128x128 to 64x64 px' in answer.message
+    assert rig.p.counters.rejected['frame'] == 1 and len(rig.sink.rewards) == 2
+
+
+def test_a_frame_stamped_before_the_first_is_rejected(rig, rollout):
+    rig.send(rollout[1])
+    rig.p.start_episode()
+    old = rollout[0]  # a replay: depth first, or the pairer knows (from the newer depth) it has none
+    rig.p.push('depth', old.depth, old.stamp_ns)
+    rig.p.push('color', old.rgb, old.stamp_ns)
+    rig.p.process_queued()
+    assert rig.p.counters.rejected['stamp'] == 1
+    assert 'was the camera clock reset?' in rig.p.end_episode().message
+
+
+def test_start_before_any_frame_arms_and_the_next_frame_starts(rig, rollout):
+    answer = rig.p.start_episode()
+    assert answer.success and answer.message == (
+        'episode armed: no frame received yet on /camera/color/image_raw (with /camera/depth/image_raw); it starts '
+        'on the next frame, if one comes within start_timeout_s = 10 s')
+    assert rig.p.episode_state == 'armed'
+    assert 'already armed' in rig.p.start_episode().message
+    rig.send(rollout[0])
+    rig.p.process_queued()
+    assert rig.p.episode_state == 'running' and len(rig.sink.rewards) == 1
+    assert rig.sink.lines[-1][1].startswith('episode started on the frame stamped 1.000 s')
+
+
+def test_a_stale_frame_arms_and_max_frame_age_applies_at_once(rig, rollout):
+    rig.send(rollout[0])
+    rig.clock.advance(1.8)
+    answer = rig.p.start_episode()
+    assert answer.success and 'the newest frame on /camera/color/image_raw (with /camera/depth/image_raw) arrived ' \
+                              '1.8 s ago (more than max_frame_age_s = 1 s)' in answer.message
+    rig.p.end_episode()  # cancels the armed episode
+    rig.send(rollout[1])
+    rig.clock.advance(1.8)
+    rig.p.apply({'max_frame_age_s': 3600.0})
+    assert rig.p.start_episode().message.startswith('episode started on the frame stamped')
+
+
+def test_an_armed_episode_times_out_and_end_cancels_it(rig, rollout):
+    rig.p.start_episode()
+    rig.clock.advance(10.5)
+    rig.p.tick()
+    assert rig.p.episode_state == 'idle'
+    assert rig.sink.lines[-1] == ('error', 'the armed episode was cancelled: no frame started it within '
+                                           'start_timeout_s = 10 s (no frame received yet on /camera/color/image_raw '
+                                           '(with /camera/depth/image_raw))')
+    rig.p.start_episode()
+    answer = rig.p.end_episode()
+    assert not answer.success and answer.message.startswith('no episode was running: the armed one was cancelled')
+
+
+def test_after_an_end_the_next_start_waits_for_a_new_frame(rig, rollout):
+    rig.send(rollout[0])
+    rig.p.start_episode()
+    rig.send(rollout[1])
+    rig.p.process_queued()
+    assert rig.p.end_episode().success
+    answer = rig.p.start_episode()
+    assert answer.message.startswith('episode armed: no frame on /camera/color/image_raw since the last episode ended')
+    rig.p.end_episode()
+    rig.send(rollout[2])  # frames arriving: the start is immediate
+    assert rig.p.start_episode().message.startswith('episode started on the frame stamped')
+
+
+def test_a_rollout_of_another_size_is_scored_with_one_warning(rig, rollout):
+    f = rollout[0]
+    K = f.K.copy()
+    K[:2] /= 4
+    rig.p.camera_info(K)
+    small = (f.rgb[::4, ::4].copy(), f.depth[::4, ::4].copy())
+    rig.p.push('color', small[0], f.stamp_ns)
+    rig.p.push('depth', small[1], f.stamp_ns)
+    answer = rig.p.start_episode()
+    assert answer.success and answer.message.count('warning:') == 1
+    assert 'the rollout is 32x32 px and the demo 128x128 px' in answer.message
+    assert [lvl for lvl, text in rig.sink.lines if '32x32' in text] == ['warn']
+
+
+def test_same_values_and_bad_values(rig):
+    for name, value in rig.p.values.items():
+        assert rig.p.check({name: value}) == '', name
+        assert rig.p.apply({name: value}) == []
+    assert 'must be an integer' in rig.p.check({'grid_size': 'abc'})
+    assert 'must be <= 100' in rig.p.check({'grid_size': 1000})
+    assert 'must be one of lk, cotracker' in rig.p.check({'tracker': 'bogus'})
+    assert rig.p.check({'use_sim_time': True}) == ''  # not ours: left to rclpy
+
+
+def test_a_bad_demo_path_is_refused_and_the_demo_stays(rig, rollout, tmp_path):
+    reason = rig.p.check({'demo_path': str(tmp_path / 'nonexistent.npz')})
+    assert 'prepared demo' in reason and 'does not exist' in reason
+    assert 'demo_path cannot be emptied' in rig.p.check({'demo_path': ''})
+    rig.send(rollout[0])
+    assert rig.p.start_episode().success
+
+
+def test_changes_during_an_episode_wait_for_its_end_and_reload_once(rig, rollout, demo_npz, tmp_path):
+    other = tmp_path / 'other.npz'
+    other.write_bytes(demo_npz.read_bytes())
+    rig.send(rollout[0])
+    rig.p.start_episode()
+    loads = rig.p.counters.demo_loads
+    for change in ({'grid_size': 20}, {'min_motion_px': 3.0}, {'demo_path': str(other)}, {'matcher': 'ncc'}):
+        assert rig.p.check(change) == ''
+        notes = rig.p.apply(change)
+        assert notes and notes[0].endswith('applied when the running episode ends')
+    rig.p.tick()
+    assert rig.p.counters.demo_loads == loads and rig.p.episode_state == 'running'
+    rig.p.end_episode()
+    assert rig.p.wait_for_demo()
+    assert rig.p.counters.demo_loads == loads + 1
+
+
+def test_one_batch_of_changes_is_one_reload(rig, demo_npz, tmp_path):
+    other = tmp_path / 'other.npz'
+    other.write_bytes(demo_npz.read_bytes())
+    loads = rig.p.counters.demo_loads
+    for name, value in (('grid_size', 24), ('lk_levels', 3), ('demo_path', str(other))):
+        rig.p.apply({name: value})
+    rig.p.tick()
+    assert rig.p.wait_for_demo() and rig.p.counters.demo_loads == loads + 1
+
+
+def test_a_demo_that_fails_to_load_leaves_the_working_one(rig, rollout, tmp_path):
+    from bagmaker import make_bag
+
+    bag = make_bag(tmp_path / 'one_frame', n=1)  # passes the quick check; preparing it fails (one frame)
+    assert rig.p.check({'demo_path': str(bag)}) == ''
+    rig.p.apply({'demo_path': str(bag)})
+    rig.p.tick()
+    rig.p.wait_for_demo()
+    assert rig.p.demo_status == 'ready' and rig.p.demo_error
+    assert any(lvl == 'error' and 'the demo loaded before stays in use' in text for lvl, text in rig.sink.lines)
+    assert rig.p.diagnostics().level == 'warn'
+    rig.send(rollout[0])
+    assert rig.p.start_episode().success
+
+
+def test_companions_follow_what_uses_them(demo_npz):
+    for values, expected in (({}, ('depth',)), ({'agent_occlusion': True}, ('depth', 'mask')),
+                             ({'point_dims': '2d'}, ()), ({'use_depth': False}, ()),
+                             ({'agent_occlusion': True, 'tracker': 'cotracker'}, ('depth',))):
+        p = LivePipeline({'demo_path': str(demo_npz), **values}, sink=Sink(), threaded=False)
+        assert p.companions == expected, values
+        p.close()
+    r = Rig(demo_npz)
+    r.p.apply({'agent_occlusion': True})
+    assert r.p.companions == ('depth',)  # at the next pause between episodes
+    r.p.tick()
+    assert r.p.companions == ('depth', 'mask')
+    r.close()
+
+
+def test_bad_start_up_values_raise(demo_npz, tmp_path):
+    from p2r_ros.errors import ConfigError
+
+    with pytest.raises(ConfigError, match='tracker'):
+        LivePipeline({'tracker': 'bogus'}, sink=Sink(), threaded=False)
+    with pytest.raises(DemoError, match='does not exist'):
+        LivePipeline({'demo_path': str(tmp_path / 'missing.npz')}, sink=Sink(), threaded=False)
+    p = LivePipeline({}, sink=Sink(), threaded=False)
+    assert p.start_episode().message == 'no demo: demo_path is empty; set it to a prepared .npz, a bag or a video'
+    assert p.diagnostics().level == 'error'
+    p.close()
+
+
+def test_the_worker_thread_scores_what_is_queued(demo_npz, rollout):
+    sink = Sink()
+    p = LivePipeline({'demo_path': str(demo_npz)}, sink=sink)
+    try:
+        assert p.wait_for_demo()
+        p.camera_info(rollout[0].K)
+        for f in rollout[:10]:
+            p.push('color', f.rgb, f.stamp_ns)
+            p.push('depth', f.depth, f.stamp_ns)
+            if f is rollout[0]:
+                assert p.start_episode().success
+        answer = p.end_episode()  # waits for the queued frames
+        dropped = p.counters.dropped['queue_full']
+        assert answer.message.startswith(f'episode return ') and f'over {10 - dropped} frames' in answer.message
+        assert len(sink.rewards) == 10 - dropped
+    finally:
+        p.close()
