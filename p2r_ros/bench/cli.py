@@ -15,24 +15,27 @@ import sys
 import time
 from pathlib import Path
 
-from p2r_ros.cli.common import add_config_flags, cli_errors, configs_from, parse_overrides
+from p2r_ros.cli.common import ArgumentParser, add_config_flags, cli_errors, configs_from, parse_overrides
 from p2r_ros.config import scorer_config
+from p2r_ros.errors import P2RError
 
 
 def _generate(data: Path, tier: str, episodes: int, demos: int) -> None:
-    from p2r_ros.cli.sim import main as sim_main
+    """Record tier ``tier`` (``p2r-sim dataset`` with the tier's options) into ``data/tier<tier>``."""
+    from p2r_ros.sim.dataset import DEFAULT_TASKS, build_dataset, plan_dataset
 
-    extra = {'A': [], 'B': ['--rollout-camera', 'corner2'], 'C': ['--appearance-gap']}[tier]
-    rc = sim_main(['dataset', '--episodes', str(episodes), '--demos', str(demos), '--stride', '2',
-                   '--out', str(data / f'tier{tier}'), '--workers', '2', *extra])
-    if rc:
-        raise SystemExit(rc)
+    extra = {'A': {}, 'B': {'rollout_camera': 'corner2'}, 'C': {'appearance_gap': True}}[tier]
+    out = data / f'tier{tier}'
+    specs = plan_dataset(DEFAULT_TASKS, episodes, out, demos=demos, stride=2, **extra)
+    errors = [r for r in build_dataset(specs, out, workers=2) if 'error' in r]
+    if errors:
+        msg = f'{len(errors)} episode(s) of tier {tier} failed to record; the first: {errors[0]["path"]}: {errors[0]["error"]}'
+        raise P2RError(msg)
 
 
 @cli_errors('p2r-bench')
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog='p2r-bench', description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(prog='p2r-bench', description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest='cmd', required=True)
     q = sub.add_parser('quality', help='reward quality against the simulator (docs/benchmarks.md)')
     q.add_argument('--data', default='.cache/bench', help='folder of tierA/ tierB/ tierC/ datasets')
@@ -66,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     th = sub.add_parser('throughput', help='offline rescoring fps vs the decode-only floor')
     th.add_argument('--data', default='.cache/bench/tierA')
     th.add_argument('--max-bags', type=int, default=24)
-    th.add_argument('--repeats', type=int, default=3, help='best of this many runs of each measurement')
+    th.add_argument('--repeats', type=int, default=3, help='runs of each measurement (each is reported)')
     th.add_argument('--json', default=None)
     add_config_flags(th)
     args = parser.parse_args(argv)

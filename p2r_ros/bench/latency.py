@@ -18,6 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from p2r_ros.errors import P2RError
+
 RATES = (30, 60, 90, 120, 160, 200)
 
 
@@ -54,17 +56,19 @@ def echo_main() -> None:
 
 
 def ensure_frames(cache: Path) -> tuple[Path, Path]:
-    """A 640x480 demo and rollout of drawer-open (recorded once into ``cache``)."""
-    out = []
-    for name, seed, mode in (('demo', 1, 'expert'), ('rollout', 2, 'expert')):
-        bag = cache / f'latency_{name}_640x480'
-        if not (bag / 'metadata.yaml').is_file():
-            subprocess.run([sys.executable, '-m', 'p2r_ros.cli.sim', 'record', '--task', 'drawer-open-v3',
-                            '--mode', mode, '--seed', str(seed), '--width', '640', '--height', '480',
-                            '--stride', '4', '--max-steps', '120', '--depth-encoding', '32FC1', '--out', str(bag)],
-                           check=True, capture_output=True)
-        out.append(bag)
-    return out[0], out[1]
+    """A 640x480 demo and rollout of drawer-open (recorded once into ``cache``, each in its own process)."""
+    from p2r_ros.sim.dataset import build_dataset
+    from p2r_ros.sim.recorder import EpisodeSpec
+
+    bags = [cache / f'latency_{name}_640x480' for name in ('demo', 'rollout')]
+    specs = [EpisodeSpec(task='drawer-open-v3', out=str(bag), seed=seed, mode='expert', width=640, height=480,
+                         stride=4, max_steps=120, depth_encoding='32FC1') for bag, seed in zip(bags, (1, 2))]
+    results = build_dataset(specs, cache, workers=1, log=lambda line: None)
+    errors = [r['error'] for r in results if 'error' in r]
+    if errors:
+        msg = f'recording the latency bench\'s episodes failed: {errors[0]}'
+        raise P2RError(msg)
+    return bags[0], bags[1]
 
 
 class Bench:
@@ -179,7 +183,7 @@ def measure(subject: str, bench: Bench, demo_npz: Path, rates: tuple[int, ...], 
               for x in ('-r', f'{t}:=/camera/{t}')]
     if subject == 'node':
         cmd = [sys.executable, '-m', 'p2r_ros.node', '--ros-args', '-p', f'demo_path:={demo_npz}',
-               '-p', 'use_agent_mask_topic:=false', *[x for p in node_params for x in ('-p', p)], *remaps]
+               *[x for p in node_params for x in ('-p', p)], *remaps]
     else:
         cmd = [sys.executable, '-c', 'from p2r_ros.bench.latency import echo_main; echo_main()', '--ros-args', *remaps]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -193,13 +197,16 @@ def measure(subject: str, bench: Bench, demo_npz: Path, rates: tuple[int, ...], 
             if subject == 'node':
                 bench.clear()  # the start frame's reward is the first one received
                 deadline = time.monotonic() + 20
-                while True:
+                while True:  # until the episode starts on the frame just published (not armed for a later one)
                     bench.publish(0)
                     time.sleep(0.2)
                     r = bench.call('/p2r_reward/start_episode')
-                    if r.success or time.monotonic() > deadline:
+                    started = r.success and r.message.startswith('episode started')
+                    if r.success and not started:
+                        bench.call('/p2r_reward/end_episode')  # cancel the armed start
+                    if started or time.monotonic() > deadline:
                         break
-                starts.append(float(r.message.split(' in ')[-1].split(' ms')[0]) if r.success else float('nan'))
+                starts.append(float(r.message.split(' in ')[-1].split(' ms')[0]) if started else float('nan'))
             stamps, got = bench.run(rate, n, clear=subject != 'node')
             if subject == 'node':
                 bench.call('/p2r_reward/end_episode')
@@ -241,76 +248,115 @@ def run(cache: Path, *, rates: tuple[int, ...] = RATES, seconds: float = 4.0,
             'p99_over_baseline_ms_at_30hz': n30.get('p99_ms', float('nan')) - b30.get('p99_ms', float('nan'))}
 
 
+class _NullSink:
+    """A :class:`p2r_ros.live.Sink` that keeps nothing (the bench times the pipeline, not the publishers)."""
+
+    def reward(self, scored: Any) -> None:
+        pass
+
+    def episode_return(self, value: float) -> None:
+        pass
+
+    def log(self, level: str, text: str) -> None:
+        pass
+
+
 def node_path(cache: Path, repeats: int = 3) -> dict[str, Any]:
     """Per-frame cost of the node's receive and worker path on the 640x480 RGB-D rollout, no DDS.
 
-    Times rclpy's deserialisation of the colour and depth messages against :func:`image_from_cdr`
-    on the same bytes, and the worker's convert-and-score (``RewardNode._to_frame`` + ``step``)
-    with Lucas-Kanade on a window around the points (the default) and on the whole frame.
+    Times rclpy's deserialisation of the colour and depth messages against :func:`image_from_cdr` on the
+    same bytes; then the node's own pipeline (:class:`p2r_ros.live.LivePipeline`, its worker driven in this
+    thread) in an episode: what the executor thread does per frame (``receive_ms``: camera_info, colour and
+    depth handed over as serialized messages, parsed, paired and queued) and what the worker does
+    (``worker_ms``: convert and score), with Lucas-Kanade on a window around the points (the default) and
+    on the whole frame. Every repeat's figure is reported (lists) with their median.
     """
     from rclpy.serialization import deserialize_message, serialize_message
     from sensor_msgs.msg import Image
 
     from p2r_ros.config import scorer_config
+    from p2r_ros.core.demo import save_demo
     from p2r_ros.core.episode import EpisodeScorer
-    from p2r_ros.core.track import LucasKanadeTracker, make_tracker
-    from p2r_ros.core.types import Frame
+    from p2r_ros.core.track import LucasKanadeTracker
     from p2r_ros.io import images
     from p2r_ros.io.bag import read_frames
     from p2r_ros.io.demo_source import load_demo
+    from p2r_ros.live import LivePipeline
 
     cache.mkdir(parents=True, exist_ok=True)
     demo_bag, rollout_bag = ensure_frames(cache)
     cfg = scorer_config()
-    demo = load_demo(demo_bag, cfg)
+    demo_npz = save_demo(load_demo(demo_bag, cfg), cache / 'node_path_demo.npz')
     frames = read_frames(rollout_bag)
     K = frames[0].K
 
-    def serialized(arr: np.ndarray, enc: str) -> bytes:
+    def serialized(arr: np.ndarray, enc: str, stamp_ns: int) -> bytes:
         f = images.image_fields(arr, enc)
-        return serialize_message(Image(height=f['height'], width=f['width'], encoding=enc, is_bigendian=0,
-                                       step=f['step'], data=f['data']))
+        msg = Image(height=f['height'], width=f['width'], encoding=enc, is_bigendian=0, step=f['step'], data=f['data'])
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+        return serialize_message(msg)
 
-    raw = [(serialized(f.rgb, 'rgb8'), serialized(f.depth, '32FC1')) for f in frames]
+    raw = [(serialized(f.rgb, 'rgb8', f.stamp_ns), serialized(f.depth, '32FC1', f.stamp_ns)) for f in frames]
 
-    def per_frame_ms(fn: Any) -> float:
-        best = float('inf')
+    def per_frame_ms(fn: Any) -> list[float]:
+        runs = []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            for i, pair in enumerate(raw):
-                fn(i, pair)
-            best = min(best, (time.perf_counter() - t0) / len(raw))
-        return 1e3 * best
-
-    out: dict[str, Any] = {'frames': len(frames), 'image': '640x480 rgb8 + 32FC1', 'points': demo.num_points}
-    out['rclpy_deserialize_ms'] = per_frame_ms(lambda i, p: (deserialize_message(p[0], Image),
-                                                            deserialize_message(p[1], Image)))
-    out['image_from_cdr_ms'] = per_frame_ms(lambda i, p: (images.image_from_cdr(p[0]), images.image_from_cdr(p[1])))
-    parsed = [(images.image_from_cdr(c), images.image_from_cdr(d)) for c, d in raw]
+            for pair in raw:
+                fn(pair)
+            runs.append(1e3 * (time.perf_counter() - t0) / len(raw))
+        return runs
 
     class WholeFrameLK(LucasKanadeTracker):
         def roi(self, points: np.ndarray, w: int, h: int) -> tuple[int, int, int, int]:
             return 0, 0, w, h
 
-    for label, tracker in (('window', make_tracker(cfg)),
-                           ('whole_frame', WholeFrameLK(window_px=cfg.lk_window_px, levels=cfg.lk_levels,
-                                                        fb_threshold_px=cfg.lk_fb_threshold_px,
-                                                        use_agent_mask=cfg.agent_occlusion))):
-        scorer = EpisodeScorer(demo, cfg, tracker=tracker)
+    def whole_frame(demo: Any, config: Any) -> EpisodeScorer:
+        return EpisodeScorer(demo, config, tracker=WholeFrameLK(
+            window_px=config.lk_window_px, levels=config.lk_levels, fb_threshold_px=config.lk_fb_threshold_px,
+            agent_mask_dilate_px=config.agent_mask_dilate_px, use_agent_mask=config.agent_occlusion))
 
-        def to_frame(i: int) -> Frame:
-            c, d = parsed[i]
-            return Frame(rgb=images.color_to_rgb(c), depth=images.depth_to_metres(d), K=K, stamp_ns=i + 1).validated()
+    def pipeline_ms(factory: Any) -> tuple[list[float], list[float]]:
+        receive, work = [], []
+        for _ in range(repeats):  # a fresh pipeline each time: the stamps start again
+            p = LivePipeline({'demo_path': str(demo_npz)}, sink=_NullSink(), threaded=False, scorer_factory=factory)
+            try:
+                if not p.wait_for_demo():
+                    msg = f'the node-path demo did not load: {p.demo_error}'
+                    raise P2RError(msg)
+                p.camera_info(K)
+                p.push('color', raw[0][0])
+                p.push('depth', raw[0][1])
+                answer = p.start_episode()  # the start (matching) is left out: `p2r-bench latency` times it
+                if not answer.success:
+                    raise P2RError(answer.message)
+                t_in = t_work = 0.0
+                for c, d in raw[1:]:
+                    t0 = time.perf_counter()
+                    p.camera_info(K)
+                    p.push('color', c)
+                    p.push('depth', d)
+                    t1 = time.perf_counter()
+                    p.process_queued()
+                    t_in, t_work = t_in + t1 - t0, t_work + time.perf_counter() - t1
+                answer = p.end_episode()
+                if not answer.message.endswith(f'over {len(raw)} frames'):
+                    raise P2RError(f'the node path lost frames: {answer.message}')
+            finally:
+                p.close()
+            receive.append(1e3 * t_in / (len(raw) - 1))
+            work.append(1e3 * t_work / (len(raw) - 1))
+        return receive, work
 
-        best = float('inf')
-        for _ in range(repeats):  # the start (matching) is left out: it is timed by `p2r-bench latency`
-            scorer.abort()
-            scorer.start(to_frame(0))
-            t0 = time.perf_counter()
-            for i in range(1, len(parsed)):
-                scorer.step(to_frame(i))
-            best = min(best, (time.perf_counter() - t0) / (len(parsed) - 1))
-        out[f'worker_ms_lk_{label}'] = 1e3 * best
-    out['deserialize_ratio'] = out['image_from_cdr_ms'] / out['rclpy_deserialize_ms']
-    out['worker_ratio_window_to_whole_frame'] = out['worker_ms_lk_window'] / out['worker_ms_lk_whole_frame']
+    out: dict[str, Any] = {'frames': len(frames), 'image': '640x480 rgb8 + 32FC1', 'repeats': repeats,
+                           'points': load_demo(demo_npz, cfg).num_points}
+    out['rclpy_deserialize_ms'] = per_frame_ms(lambda p: (deserialize_message(p[0], Image),
+                                                          deserialize_message(p[1], Image)))
+    out['image_from_cdr_ms'] = per_frame_ms(lambda p: (images.image_from_cdr(p[0]), images.image_from_cdr(p[1])))
+    out['receive_ms'], out['worker_ms_lk_window'] = pipeline_ms(EpisodeScorer)
+    _, out['worker_ms_lk_whole_frame'] = pipeline_ms(whole_frame)
+    median = {k: float(np.median(v)) for k, v in out.items() if isinstance(v, list)}
+    out['median'] = median
+    out['deserialize_ratio'] = median['image_from_cdr_ms'] / median['rclpy_deserialize_ms']
+    out['worker_ratio_window_to_whole_frame'] = median['worker_ms_lk_window'] / median['worker_ms_lk_whole_frame']
     return out

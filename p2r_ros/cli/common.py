@@ -1,15 +1,26 @@
-"""What the command-line tools share: config loading, topic flags, and turning errors into one line."""
+"""What the command-line tools share: config loading, topic flags, and turning errors into one line.
+
+As in ros2cli, the commands (``cli/``) parse arguments, call the library and print; the work lives in
+library modules (:mod:`p2r_ros.rescore`, :mod:`p2r_ros.sim.dataset`, :mod:`p2r_ros.core`).
+"""
 
 from __future__ import annotations
 
 import argparse
 import functools
 import sys
-from typing import Any, Callable
+from typing import Any, Callable, NoReturn
 
 from p2r_ros.config import load_parameters_yaml, node_config, scorer_config, split_parameters
 from p2r_ros.errors import P2RError
 from p2r_ros.io.bag import BagTopics
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse with a bad argument reported in one line (``prog: error: ...``), exit status 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f'{self.prog}: error: {message} (see {self.prog} --help)\n')
 
 
 def add_topic_flags(p: argparse.ArgumentParser, prefix: str = '') -> None:
@@ -62,7 +73,8 @@ def configs_from(args: argparse.Namespace) -> tuple[Any, Any]:
 
 
 def cli_errors(prog: str) -> Callable[[Callable[..., int]], Callable[..., int]]:
-    """Decorate a main(): a P2RError becomes one line on stderr and exit status 2."""
+    """Decorate a main(): a P2RError becomes one line on stderr and exit status 2, and the exit of argparse
+    (a bad argument, ``--help``) a return value, so that ``main(argv)`` returns in every case."""
 
     def deco(fn: Callable[..., int]) -> Callable[..., int]:
         @functools.wraps(fn)
@@ -75,6 +87,8 @@ def cli_errors(prog: str) -> Callable[[Callable[..., int]], Callable[..., int]]:
             except KeyboardInterrupt:
                 print(f'{prog}: interrupted', file=sys.stderr)
                 return 130
+            except SystemExit as done:
+                return done.code if isinstance(done.code, int) else (0 if done.code is None else 2)
 
         return wrapper
 

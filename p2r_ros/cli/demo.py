@@ -15,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from p2r_ros.cli.common import add_config_flags, add_topic_flags, cli_errors, configs_from, topics_from
+from p2r_ros.cli.common import ArgumentParser, add_config_flags, add_topic_flags, cli_errors, configs_from, topics_from
 from p2r_ros.core.demo import prepare_demo, save_demo
 from p2r_ros.core.types import DemoTracks
 from p2r_ros.io.bag import is_bag, source_hash
@@ -42,8 +42,7 @@ def draw_preview(demo: DemoTracks, first: np.ndarray, last: np.ndarray, scale: i
 
 @cli_errors('p2r-demo')
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog='p2r-demo', description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(prog='p2r-demo', description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest='cmd', required=True)
     prep = sub.add_parser('prepare', help='prepare a demo')
     prep.add_argument('demo', help='rosbag2 bag directory, .mcap file or video file')

@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from p2r_ros.cli.common import cli_errors
+from p2r_ros.cli.common import ArgumentParser, cli_errors
 from p2r_ros.errors import BagError
 
 
@@ -32,8 +32,7 @@ def message_class(msgtype: str) -> Any:
 
 @cli_errors('p2r-play')
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog='p2r-play', description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(prog='p2r-play', description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('bag', help='rosbag2 bag directory or .mcap file')
     parser.add_argument('--rate', type=float, default=1.0, help='multiple of the recorded rate (default 1)')
     parser.add_argument('--topics', nargs='*', help='only these topics (default: all)')
@@ -46,73 +45,68 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--start-delay', type=float, default=0.0, metavar='S',
                         help='wait S seconds after discovery before the first message')
     args, ros_args = parser.parse_known_args(argv)
+    if ros_args and ros_args[0] != '--ros-args':
+        parser.error(f'unrecognized arguments: {" ".join(ros_args)} (ROS arguments go after --ros-args)')
     if args.rate <= 0:
         parser.error('--rate must be positive')
-    from rosbags.highlevel import AnyReader
-
-    from p2r_ros.io.bag import typestore
-
     mapping = {}
     for item in args.map:
         if ':=' not in item:
             parser.error(f'--map takes FROM:=TO, got {item!r}')
         a, b = item.split(':=', 1)
         mapping[a] = b
-
-    import rclpy
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
-
     path = Path(args.bag)
-    if not path.exists():
-        raise BagError(f'bag {path} does not exist')
-    rclpy.init(args=['--ros-args', *ros_args] if ros_args else None)
-    node = rclpy.create_node('p2r_play')
-    count = 0
-    try:
-        try:
-            reader = AnyReader([path], default_typestore=typestore())
-            reader.open()
-        except Exception as err:
-            raise BagError(f'bag {path} cannot be opened ({type(err).__name__}: {err})') from err
+    from p2r_ros.io.bag import open_bag
+
+    with open_bag(path) as reader:
         conns = [c for c in reader.connections if not args.topics or c.topic in args.topics]
         if not conns:
             raise BagError(f'bag {path} has none of the topics {args.topics}; it has '
                            f'{", ".join(sorted({c.topic for c in reader.connections}))}')
+        count = _play(reader, conns, args, mapping, ros_args)
+    print(f'p2r-play: published {count} messages from {path}')
+    return 0
+
+
+def _play(reader: Any, conns: list[Any], args: argparse.Namespace, mapping: dict[str, str], ros_args: list[str]) -> int:
+    """Publish the messages of ``conns`` as recorded; returns how many."""
+    import rclpy
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    # Only the ROS arguments: rclpy would read sys.argv otherwise, and take --map FROM:=TO for a remap rule.
+    rclpy.init(args=['p2r-play', *ros_args])
+    node = rclpy.create_node('p2r_play')
+    count = 0
+    try:
         qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
-        pubs = {}
-        for c in conns:
-            pubs[c.id] = node.create_publisher(message_class(c.msgtype), mapping.get(c.topic, c.topic), qos)
+        pubs = {c.id: node.create_publisher(message_class(c.msgtype), mapping.get(c.topic, c.topic), qos)
+                for c in conns}
         image_pubs = [pubs[c.id] for c in conns if c.msgtype.startswith('sensor_msgs/msg/')]
         deadline = time.monotonic() + args.wait_subscribers
         while time.monotonic() < deadline and not all(p.get_subscription_count() > 0 for p in image_pubs):
             rclpy.spin_once(node, timeout_sec=0.05)
         time.sleep(args.start_delay)
         t_wall0 = time.monotonic()
-        t_bag0 = None
-        first_stamp = None
+        t_bag0 = first_stamp = None
         held = args.hold_first <= 0
         for conn, log_ns, raw in reader.messages(connections=conns):
             if t_bag0 is None:
-                t_bag0 = log_ns
-                first_stamp = log_ns
+                t_bag0 = first_stamp = log_ns
             if not held and log_ns > first_stamp:
                 node.get_logger().info(f'holding after the first frame for {args.hold_first:.1f} s')
                 time.sleep(args.hold_first)
                 held = True
                 t_wall0, t_bag0 = time.monotonic(), log_ns
-            due = t_wall0 + (log_ns - t_bag0) / 1e9 / args.rate
-            wait = due - time.monotonic()
+            wait = t_wall0 + (log_ns - t_bag0) / 1e9 / args.rate - time.monotonic()
             if wait > 0:
                 time.sleep(wait)
             pubs[conn.id].publish(bytes(raw))
             count += 1
-        reader.close()
         time.sleep(0.2)  # let the last messages leave before the publishers go
-        print(f'p2r-play: published {count} messages from {path}')
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
-    return 0
+    return count
 
 
 if __name__ == '__main__':

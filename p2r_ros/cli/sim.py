@@ -10,10 +10,10 @@ import argparse
 import json
 import sys
 
+from p2r_ros.cli.common import ArgumentParser, cli_errors
+from p2r_ros.errors import P2RError
+from p2r_ros.sim.dataset import DEFAULT_TASKS
 from p2r_ros.sim.policies import MODES, SCHEDULES
-
-DEFAULT_TASKS = ('drawer-open-v3', 'door-open-v3', 'button-press-topdown-v3', 'window-open-v3',
-                 'faucet-open-v3', 'plate-slide-v3')
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -30,9 +30,18 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help='16UC1 millimetres (default, smaller) or 32FC1 metres')
 
 
+def _check_tasks(tasks: list[str]) -> None:
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+    unknown = [t for t in tasks if t not in ALL_V3_ENVIRONMENTS]
+    if unknown:
+        msg = f'unknown Meta-World task(s) {", ".join(unknown)}; e.g. {", ".join(DEFAULT_TASKS)}'
+        raise P2RError(msg)
+
+
+@cli_errors('p2r-sim')
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog='p2r-sim', description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(prog='p2r-sim', description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest='cmd', required=True)
     rec = sub.add_parser('record', help='record one episode')
     rec.add_argument('--task', required=True)
@@ -56,12 +65,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     from p2r_ros.sim.recorder import EpisodeSpec, record_episode
 
+    _check_tasks([args.task] if args.cmd == 'record' else args.tasks)
     if args.cmd == 'record':
         try:
             params = json.loads(args.params)
         except json.JSONDecodeError as err:
-            print(f'p2r-sim: --params is not valid JSON: {err}', file=sys.stderr)
-            return 2
+            raise P2RError(f'--params is not valid JSON: {err}') from err
         summary = record_episode(EpisodeSpec(
             task=args.task, out=args.out, seed=args.seed, mode=args.mode, params=params, camera=args.camera,
             width=args.width or args.size, height=args.height or args.size, stride=args.stride, max_steps=args.max_steps,

@@ -19,6 +19,10 @@ import numpy as np
 from p2r_ros.sim.policies import dataset_schedule
 from p2r_ros.sim.recorder import EpisodeSpec
 
+#: The tasks of a dataset unless told otherwise (the benchmark's six).
+DEFAULT_TASKS = ('drawer-open-v3', 'door-open-v3', 'button-press-topdown-v3', 'window-open-v3',
+                 'faucet-open-v3', 'plate-slide-v3')
+
 
 def plan_dataset(tasks: Sequence[str], episodes: int, out: str | Path, *, demos: int = 1, seed: int = 0,
                  camera: str = 'corner3', rollout_camera: str | None = None, size: int = 128, stride: int = 2,
