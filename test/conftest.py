@@ -25,12 +25,6 @@ def bag_summary(path: Path) -> dict:
     return read_summary(path)
 
 
-@pytest.fixture(scope='session')
-def bags_dir() -> Path:
-    assert BAGS.is_dir(), 'bags/ is missing; regenerate it with the command in bags/README.md'
-    return BAGS
-
-
 @pytest.fixture(scope='session', autouse=True)
 def compiled_kernels() -> None:
     """Compile the numba kernels once, before any test: on a fresh clone the first compile takes seconds,

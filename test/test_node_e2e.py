@@ -12,6 +12,7 @@ import rclpy
 from conftest import BAGS
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float32
 from std_srvs.srv import Trigger
 
@@ -22,6 +23,7 @@ from p2r_ros.io.demo_source import load_demo
 
 TASK = 'drawer-open-v3'
 CAMERA = ['/camera/color/image_raw', '/camera/depth/image_raw', '/camera/color/camera_info', '/camera/agent_mask']
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 REMAPS = ['-r', 'color/image_raw:=/camera/color/image_raw', '-r', 'depth/image_raw:=/camera/depth/image_raw',
           '-r', 'color/camera_info:=/camera/color/camera_info', '-r', 'agent_mask:=/camera/agent_mask']
 
@@ -74,22 +76,22 @@ def _call(node, cli, timeout=10.0):
 def _play_episode(client, bag):
     rewards, returns = [], []
     s1 = client.create_subscription(Float32, '/p2r_reward/reward', lambda m: rewards.append(m.data), 500)
-    s2 = client.create_subscription(Float32, '/p2r_reward/episode_return', lambda m: returns.append(m.data), 10)
+    s2 = client.create_subscription(Float32, '/p2r_reward/episode_return', lambda m: returns.append(m.data), LATCHED)
     start = client.create_client(Trigger, '/p2r_reward/start_episode')
     end = client.create_client(Trigger, '/p2r_reward/end_episode')
     assert start.wait_for_service(timeout_sec=30) and end.wait_for_service(timeout_sec=30)
+    deadline = time.monotonic() + 30
+    while True:  # the node answers 'loading' until its demo is ready, then arms: the next frame starts the episode
+        r = _call(client, start)
+        if r.success:
+            break
+        assert 'the demo is loading' in r.message, r.message
+        assert time.monotonic() < deadline, r.message
+        time.sleep(0.2)
+    assert r.message.startswith('episode armed: no frame'), r.message
     player = subprocess.Popen([sys.executable, '-m', 'p2r_ros.cli.play', str(bag), '--rate', '0.5',
-                               '--hold-first', '4', '--topics', *CAMERA], stdout=subprocess.PIPE,
-                              stderr=subprocess.STDOUT, text=True)
+                               '--topics', *CAMERA], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        deadline = time.monotonic() + 30
-        while True:  # the node refuses to start until the first frame is there
-            r = _call(client, start)
-            if r.success:
-                break
-            assert 'no camera frame received yet' in r.message or 'still loading' in r.message, r.message
-            assert time.monotonic() < deadline, r.message
-            time.sleep(0.2)
         while player.poll() is None:
             client.executor_.spin_once(timeout_sec=0.05)
         out = player.stdout.read()
@@ -125,6 +127,7 @@ def test_live_rewards_match_offline_and_rank_success_first(node_process, client,
                                              f'node diagnostics {diag}; node log:\n' + open(node_process.log_path).read())
         offline = scorer.score(frames)
         assert len(returns) == 1
-        assert returns[0] == pytest.approx(offline.episode_return, abs=1e-4)
+        assert rewards == pytest.approx(list(offline.rewards), abs=1e-6)  # Float32 on the wire
+        assert returns[0] == pytest.approx(offline.episode_return, abs=1e-6)
         results[name] = returns[0]
     assert results['rollout_000'] > results['rollout_001']

@@ -25,6 +25,21 @@ def test_package_xml_is_format_3_and_lists_dependencies():
     assert (ROOT / 'resource' / 'p2r_ros').is_file()
 
 
+def test_package_xml_lists_every_ros_package_and_pip_module_the_code_imports():
+    import re
+
+    root = ElementTree.parse(ROOT / 'package.xml').getroot()
+    deps = {e.text for e in root.iter('exec_depend')}
+    imported = set()
+    for path in (ROOT / 'p2r_ros').rglob('*.py'):
+        imported |= set(re.findall(r'^\s*(?:from|import) (rclpy|rcl_interfaces|[a-z]+_(?:msgs|srvs)|mcap|rosbags)\b',
+                                   path.read_text(), re.M))
+    keys = {'mcap': 'python3-mcap-pip', 'rosbags': 'python3-rosbags-pip'}
+    assert {'rclpy', 'rcl_interfaces', 'mcap'} <= imported
+    assert {keys.get(m, m) for m in imported} <= deps
+
+
+@pytest.mark.slow
 def test_colcon_build_installs_scripts_marker_and_config(tmp_path):
     colcon = shutil.which('colcon') or str(Path(sys.executable).with_name('colcon'))
     if not Path(colcon).exists():

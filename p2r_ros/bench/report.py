@@ -102,7 +102,8 @@ def write_report(tiers: dict[str, dict[str, Any]], out: Path, command: str) -> P
     lines += [f'- `{m}`: {METHODS[m][2]}' for m in METHODS]
     lines += ['', '## Beside the paper', '',
               '| | P2R | HuDOR(+) | ROT | R3M | VIP | GVL | pixel-MSE | oracle |', '|---|---|---|---|---|---|---|---|---|',
-              '| paper Table 1, Meta-World robot demo (AP) | 0.78 | 0.79 | 0.67 | 0.48 | 0.72 | 0.36 | - | - |']
+              '| paper Table 1, Meta-World robot demo (AP) | '
+              + ' | '.join(_f(PAPER_TABLE1[k]) for k in ('P2R', 'HuDOR', 'ROT', 'R3M', 'VIP', 'GVL')) + ' | - | - |']
     if 'A' in tiers:
         s = summarize(tiers['A'])
         lines.append(f'| ours, tier A (AP) | {_f(s["p2r"]["all"]["ap"])} | {_f(s["hudor_plus"]["all"]["ap"])} | - | - '
