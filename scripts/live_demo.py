@@ -10,11 +10,15 @@ from pathlib import Path
 
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float32
 from std_srvs.srv import Trigger
 
+from p2r_ros.io.bag import read_frames
+
 ROOT = Path(__file__).resolve().parents[1]
-CAMERA = ['/camera/color/image_raw', '/camera/depth/image_raw', '/camera/color/camera_info', '/camera/agent_mask']
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+CAMERA = ['/camera/color/image_raw', '/camera/depth/image_raw', '/camera/color/camera_info']  # what the node subscribes
 
 
 def main() -> int:
@@ -23,7 +27,7 @@ def main() -> int:
     demo_npz = Path(tempfile.mkdtemp()) / 'demo.npz'
     subprocess.run([sys.executable, '-m', 'p2r_ros.cli.demo', 'prepare', str(bags / 'demo_00'), '-o',
                     str(demo_npz)], check=True)
-    remaps = [x for t in ('color/image_raw', 'depth/image_raw', 'color/camera_info', 'agent_mask')
+    remaps = [x for t in ('color/image_raw', 'depth/image_raw', 'color/camera_info')
               for x in ('-r', f'{t}:=/camera/{t}')]
     node = subprocess.Popen([sys.executable, '-m', 'p2r_ros.node', '--ros-args', '--params-file',
                              str(ROOT / 'config' / 'p2r_reward.yaml'), '-p', f'demo_path:={demo_npz}', *remaps])
@@ -35,7 +39,7 @@ def main() -> int:
     returns: list[float] = []
     client.create_subscription(Float32, '/p2r_reward/reward',
                                lambda m: (rewards.append(m.data), print(f'reward[{len(rewards) - 1}] = {m.data:.6f}')), 500)
-    client.create_subscription(Float32, '/p2r_reward/episode_return', lambda m: returns.append(m.data), 10)
+    client.create_subscription(Float32, '/p2r_reward/episode_return', lambda m: returns.append(m.data), LATCHED)
     start = client.create_client(Trigger, '/p2r_reward/start_episode')
     end = client.create_client(Trigger, '/p2r_reward/end_episode')
 
@@ -49,15 +53,19 @@ def main() -> int:
         if not (start.wait_for_service(timeout_sec=30) and end.wait_for_service(timeout_sec=30)):
             print('the node did not come up', file=sys.stderr)
             return 1
-        player = subprocess.Popen([sys.executable, '-m', 'p2r_ros.cli.play', str(bags / rollout),
-                                   '--hold-first', '3', '--topics', *CAMERA])
-        deadline = time.monotonic() + 30
+        # Ready first: the node answers 'loading' until its demo is ready (on a fresh clone the first run
+        # also compiles the per-frame kernels), then arms the episode, which starts on the next frame: the bag's
+        # first. Only then does the bag play.
+        deadline = time.monotonic() + 120
         while True:
             r = call(start)
             print(f'start_episode: success={r.success} message={r.message!r}')
-            if r.success or time.monotonic() > deadline:
+            if r.success or time.monotonic() > deadline or 'loading' not in r.message:
                 break
             time.sleep(0.5)
+        if not r.success:
+            return 1
+        player = subprocess.Popen([sys.executable, '-m', 'p2r_ros.cli.play', str(bags / rollout), '--topics', *CAMERA])
         while player.poll() is None:
             ex.spin_once(timeout_sec=0.05)
         t_end = time.monotonic() + 1.0
@@ -68,9 +76,10 @@ def main() -> int:
         t_end = time.monotonic() + 3.0
         while not returns and time.monotonic() < t_end:
             ex.spin_once(timeout_sec=0.05)
-        print(f'{task}/{rollout}: {len(rewards)} rewards, episode return '
+        frames = len(read_frames(bags / rollout))
+        print(f'{task}/{rollout}: {len(rewards)} rewards for {frames} frames, episode return '
               f'{returns[0] if returns else float("nan"):.6f}')
-        return 0 if returns else 1
+        return 0 if returns and len(rewards) == frames else 1
     finally:
         if player is not None and player.poll() is None:
             player.terminate()

@@ -22,7 +22,7 @@ from p2r_ros.io.bag import read_frames
 from p2r_ros.io.demo_source import load_demo
 
 TASK = 'drawer-open-v3'
-CAMERA = ['/camera/color/image_raw', '/camera/depth/image_raw', '/camera/color/camera_info', '/camera/agent_mask']
+CAMERA = ['/camera/color/image_raw', '/camera/depth/image_raw', '/camera/color/camera_info']  # what the node subscribes
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 REMAPS = ['-r', 'color/image_raw:=/camera/color/image_raw', '-r', 'depth/image_raw:=/camera/depth/image_raw',
           '-r', 'color/camera_info:=/camera/color/camera_info', '-r', 'agent_mask:=/camera/agent_mask']
@@ -76,7 +76,7 @@ def _call(node, cli, timeout=10.0):
 def _play_episode(client, bag):
     rewards, returns = [], []
     s1 = client.create_subscription(Float32, '/p2r_reward/reward', lambda m: rewards.append(m.data), 500)
-    s2 = client.create_subscription(Float32, '/p2r_reward/episode_return', lambda m: returns.append(m.data), LATCHED)
+    s2 = None
     start = client.create_client(Trigger, '/p2r_reward/start_episode')
     end = client.create_client(Trigger, '/p2r_reward/end_episode')
     assert start.wait_for_service(timeout_sec=30) and end.wait_for_service(timeout_sec=30)
@@ -101,6 +101,8 @@ def _play_episode(client, bag):
             client.executor_.spin_once(timeout_sec=0.05)
         r = _call(client, end)
         assert r.success, r.message
+        # ``ros2 topic echo --once`` after the end: the return is latched, a late subscriber gets it
+        s2 = client.create_subscription(Float32, '/p2r_reward/episode_return', lambda m: returns.append(m.data), LATCHED)
         t_end = time.monotonic() + 5.0
         while not returns and time.monotonic() < t_end:
             client.executor_.spin_once(timeout_sec=0.05)
@@ -108,7 +110,8 @@ def _play_episode(client, bag):
         if player.poll() is None:
             player.kill()
         client.destroy_subscription(s1)
-        client.destroy_subscription(s2)
+        if s2 is not None:
+            client.destroy_subscription(s2)
         client.destroy_client(start)
         client.destroy_client(end)
     return rewards, returns

@@ -112,3 +112,19 @@ def test_live_and_offline_choose_the_same_companions(seed):
     complete = [g for g in kept if g[1] is not None and g[2] is not None]
     assert dropped_live == complete
     assert sum(counts.values()) == len(kept) - len(complete) > 0
+
+
+def test_a_stream_that_starts_again_pairs_again():
+    """A bag played twice: stamps go back, and the second play pairs as the first did."""
+    for companion_first in (False, True):
+        p = _pairer(info=True)
+        p.add('info', 0, 'K')
+        got = []
+        for play in range(2):
+            for i in range(5):
+                t = 1000 * MS + i * 33 * MS
+                order = [('depth', f'd{play}{i}'), ('color', f'c{play}{i}')]
+                for role, payload in (order if companion_first else order[::-1]):
+                    got += [(f.color, f.depth) for f in p.add(role, t, payload)]
+        assert got == [(f'c{k}{i}', f'd{k}{i}') for k in range(2) for i in range(5)], companion_first
+        assert not p.dropped

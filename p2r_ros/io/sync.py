@@ -11,7 +11,10 @@ in stamp order, so once one stamped at least the best distance after the colour 
 seen, nothing nearer can come, and once one stamped more than ``tolerance_ns`` after it has been
 seen with none within the tolerance, there is none. When depth is needed, a frame also needs the
 intrinsics: it leaves once a camera_info has been seen, and carries the newest one. Frames leave in
-the order their colour images came.
+the order their colour images came. A stream whose stamps go back has started again (a bag played
+again, a camera clock reset): what it sent before is forgotten, and when the colour stream starts
+again, the colour images still waiting leave with what they have and every companion sent before is
+forgotten, except what a companion stream sent since it started again itself.
 
 What becomes of a colour image that has no companion within the tolerance is the caller's policy:
 ``unpaired='drop'`` (live) drops it and counts the cause; ``'keep'`` (offline) lets it leave
@@ -83,6 +86,8 @@ class StampPairer:
         self._backlog = backlog
         self._buffers: dict[str, deque[tuple[int, Any]]] = {r: deque(maxlen=history) for r in COMPANIONS}
         self._newest: dict[str, int | None] = {r: None for r in COMPANIONS}
+        self._last_color: int | None = None
+        self._restarted: set[str] = set()  # companion streams that started again before the colour stream did
         self._info: Any = None
 
     # -- feeding ---------------------------------------------------------------------------------
@@ -91,21 +96,37 @@ class StampPairer:
 
         A stream's messages are expected in stamp order; an info's stamp is not used.
         """
+        stamp_ns = int(stamp_ns)
+        out: list[PairedFrame] = []
         if role == 'color':
+            if self._last_color is not None and stamp_ns < self._last_color:  # the stream started again
+                out = self._drain(now_ns, final=True)
+                for companion in set(COMPANIONS) - self._restarted:
+                    self._forget(companion)
+                self._restarted.clear()
+            self._last_color = stamp_ns
             if self._backlog is not None and len(self._pending) >= self._backlog:
                 self._pending.popleft()
                 self.dropped['pairing_backlog'] += 1
-            self._pending.append(PairedFrame(int(stamp_ns), payload, received_ns=int(now_ns)))
+            self._pending.append(PairedFrame(stamp_ns, payload, received_ns=int(now_ns)))
         elif role == 'info':
             self._info = payload
         elif role in COMPANIONS:
-            self._buffers[role].append((int(stamp_ns), payload))
             newest = self._newest[role]
-            self._newest[role] = int(stamp_ns) if newest is None else max(newest, int(stamp_ns))
+            if newest is not None and stamp_ns < newest:  # the stream started again
+                self._forget(role)
+                self._restarted.add(role)
+            self._buffers[role].append((stamp_ns, payload))
+            self._newest[role] = stamp_ns if self._newest[role] is None else max(self._newest[role], stamp_ns)
         else:
             msg = f'unknown role {role!r}; use color, depth, mask or info'
             raise ValueError(msg)
-        return self._drain(now_ns, final=False)
+        return out + self._drain(now_ns, final=False)
+
+    def _forget(self, role: str) -> None:
+        """Forget what the companion stream ``role`` sent (before it, or the colour stream, started again)."""
+        self._buffers[role].clear()
+        self._newest[role] = None
 
     def poll(self, now_ns: int) -> list[PairedFrame]:
         """Let colour images that waited ``timeout_ns`` give up (call it periodically, live)."""
