@@ -71,6 +71,7 @@ def checkpoint(tmp_path_factory):
     return path
 
 
+@pytest.mark.slow
 def test_official_checkpoint_loads_and_computes_the_official_forward(checkpoint):
     model = D.load_model('vits14', checkpoint)
     x = torch.randn(1, 3, 518, 518, generator=torch.Generator().manual_seed(1))
@@ -80,6 +81,7 @@ def test_official_checkpoint_loads_and_computes_the_official_forward(checkpoint)
     assert torch.allclose(ours, ref, atol=2e-4), float((ours - ref).abs().max())
 
 
+@pytest.mark.slow
 def test_checkpoint_with_missing_or_wrong_keys(tmp_path, checkpoint):
     sd = official_state()
     del sd['blocks.3.attn.qkv.weight']
@@ -100,6 +102,7 @@ def test_checkpoint_with_missing_or_wrong_keys(tmp_path, checkpoint):
         D.load_model('vits14', tmp_path / 'junk.pth')
 
 
+@pytest.mark.slow
 def test_hub_cache_is_searched(tmp_path, monkeypatch, checkpoint):
     monkeypatch.setattr(torch.hub, 'get_dir', lambda: str(tmp_path))
     with pytest.raises(BackendError, match=str(tmp_path / 'checkpoints')):
@@ -138,6 +141,7 @@ def test_sub_patch_refinement_on_a_synthetic_similarity_map():
         assert err < 0.25 and err < math.hypot(i - peak[0], j - peak[1]) + 1e-9, (peak, fi, fj)
 
 
+@pytest.mark.slow
 def test_dinov2_matcher_through_the_config(checkpoint):
     cfg = scorer_config(matcher='dinov2', dinov2_checkpoint=str(checkpoint), device='cpu')
     matcher = make_matcher(cfg)

@@ -29,6 +29,7 @@ def test_metrics():
     assert gap.shape == (50,) and np.all(gap > 0)
 
 
+@pytest.mark.slow
 def test_overrides_apply_under_each_methods_own():
     import json
 

@@ -117,6 +117,7 @@ def _play_episode(client, bag):
     return rewards, returns
 
 
+@pytest.mark.slow
 def test_live_rewards_match_offline_and_rank_success_first(node_process, client, demo_npz):
     scorer = EpisodeScorer(load_demo_npz(demo_npz), scorer_config())
     results = {}

@@ -85,6 +85,7 @@ def test_reward_bags_reread_by_mcap(results):
         assert ret[0] == pytest.approx(float(row['return']), abs=1e-6)
 
 
+@pytest.mark.slow
 def test_two_workers_equal_one(tmp_path):
     task = BAGS / TASKS[1]
     assert _run(tmp_path / 'w1', task / 'demo_00', task, '--no-plots', '--workers', 1) == 0
@@ -125,6 +126,7 @@ def test_config_file_is_the_nodes_yaml(tmp_path):
     assert float(a[0]['return']) != float(b[0]['return'])  # 3-D metres vs 2-D pixels
 
 
+@pytest.mark.slow
 def test_ray_local_cluster_equals_local_run(tmp_path):
     ray = pytest.importorskip('ray', reason='Ray is an optional extra (installed by the test set-up)')
     task = BAGS / TASKS[2]

@@ -6,11 +6,14 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from p2r_ros.io.bag import read_frames, read_scalars
 from p2r_ros.sim.dataset import read_summary
 from p2r_ros.sim.policies import MODES, make_policy
 
 
+@pytest.mark.slow
 def test_dataset_one_task_four_episodes(tmp_path):
     out = tmp_path / 'ds'
     cmd = [sys.executable, '-m', 'p2r_ros.cli.sim', 'dataset', '--tasks', 'drawer-open-v3', '--episodes', '4',
