@@ -35,7 +35,7 @@ from p2r_ros.core.episode import EpisodeScorer
 from p2r_ros.core.types import DemoTracks, Frame
 from p2r_ros.errors import InputError, P2RError
 from p2r_ros.io import images
-from p2r_ros.io.bag import BagTopics
+from p2r_ros.io.bag import CameraTopics
 from p2r_ros.io.demo_source import check_demo_source, load_demo
 from p2r_ros.io.sync import DROP_CAUSES, PairedFrame, StampPairer
 
@@ -46,20 +46,6 @@ DROPPED = (*DROP_CAUSES, 'queue_full')
 REJECTED = ('message', 'camera_info', 'frame', 'stamp')
 END_DRAIN_S = 2.0  # ~/end_episode waits at most this long for the frames already queued
 LATENCY_WINDOW = 300  # frames in the latency percentiles of diagnostics
-
-
-@dataclass(frozen=True)
-class Topics:
-    """The resolved names of the camera topics, used in every message about them."""
-
-    color: str = 'color/image_raw'
-    depth: str = 'depth/image_raw'
-    camera_info: str = 'color/camera_info'
-    agent_mask: str = 'agent_mask'
-
-    def of(self, role: str) -> str:
-        return {'color': self.color, 'depth': self.depth, 'mask': self.agent_mask, 'info': self.camera_info,
-                'camera_info': self.camera_info}[role]
 
 
 @dataclass(frozen=True)
@@ -182,7 +168,7 @@ class LivePipeline:
     Args:
         values: parameter values by name (:data:`p2r_ros.config.ALL_SPECS`; the rest keep their defaults).
             A bad value raises :class:`ConfigError`, and so does a ``demo_path`` that cannot be a demo.
-        topics: the resolved camera topic names, for messages.
+        topics: the camera topics as resolved (remapped), for messages.
         sink: where rewards, returns and log lines go.
         clock: monotonic time in ns (receipt times, ages, timeouts).
         threaded: score frames on a worker thread; without it, :meth:`process_queued` scores them
@@ -190,7 +176,7 @@ class LivePipeline:
         scorer_factory: builds the :class:`EpisodeScorer` of a loaded demo (a bench passes another tracker).
     """
 
-    def __init__(self, values: Mapping[str, Any] | None = None, *, topics: Topics = Topics(), sink: Sink,
+    def __init__(self, values: Mapping[str, Any] | None = None, *, topics: CameraTopics = CameraTopics(), sink: Sink,
                  clock: Callable[[], int] = time.monotonic_ns, threaded: bool = True,
                  scorer_factory: Callable[[DemoTracks, Any], EpisodeScorer] = EpisodeScorer) -> None:
         self.values = {name: spec.default for name, spec in ALL_SPECS.items()}
@@ -465,9 +451,9 @@ class LivePipeline:
             self._worker.join(timeout=2.0)
 
     # -- demo ------------------------------------------------------------------------------------
-    def _demo_topics(self, values: Mapping[str, Any] | None = None) -> BagTopics:
+    def _demo_topics(self, values: Mapping[str, Any] | None = None) -> CameraTopics:
         v = values or self.values
-        return BagTopics(color=v['demo_color_topic'], depth=v['demo_depth_topic'],
+        return CameraTopics(color=v['demo_color_topic'], depth=v['demo_depth_topic'],
                          camera_info=v['demo_camera_info_topic'], agent_mask=v['demo_agent_mask_topic'])
 
     def _demo_problem(self) -> str:
@@ -504,7 +490,7 @@ class LivePipeline:
         threading.Thread(target=self._load, args=(gen, cfg, path, topics, tolerance), name='p2r_demo_loader',
                          daemon=True).start()
 
-    def _load(self, gen: int, cfg: Any, path: str, topics: BagTopics, tolerance_s: float) -> None:
+    def _load(self, gen: int, cfg: Any, path: str, topics: CameraTopics, tolerance_s: float) -> None:
         t0 = time.monotonic()
         try:
             demo = load_demo(Path(path), cfg, topics, tolerance_s=tolerance_s)
@@ -672,4 +658,4 @@ class LivePipeline:
 
 
 __all__ = ['Answer', 'Counters', 'Diagnostics', 'LivePipeline', 'Overlay', 'Problem', 'Scored',
-           'Sink', 'Topics']
+           'Sink']

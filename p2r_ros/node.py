@@ -27,7 +27,8 @@ from p2r_ros.config import ALL_SPECS, NOW, ParamSpec
 from p2r_ros.core import cvthreads
 from p2r_ros.errors import P2RError
 from p2r_ros.io import images
-from p2r_ros.live import LivePipeline, Scored, Topics
+from p2r_ros.io.bag import CameraTopics
+from p2r_ros.live import LivePipeline, Scored
 
 NODE_NAME = 'p2r_reward'
 SWITCH_INTERVAL_S = 0.0005  # the GIL switch interval of the node process
@@ -67,7 +68,7 @@ class RewardNode(Node):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
         values = {s.name: self.declare_parameter(s.name, s.default, descriptor(s)).value for s in ALL_SPECS.values()}
-        topics = Topics(*(self.resolve_topic_name(name) for name in SUBSCRIPTIONS))
+        topics = CameraTopics(*(self.resolve_topic_name(name) for name in SUBSCRIPTIONS))
         types = {'~/reward': Float32, '~/episode_return': Float32, '~/debug_image': Image, '/diagnostics': DiagnosticArray}
         self._pubs = {name: self.create_publisher(types[name], name, QOS[name]) for name in PUBLICATIONS}
         self.pipeline = LivePipeline(values, topics=topics, sink=self)

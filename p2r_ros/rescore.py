@@ -29,7 +29,7 @@ from typing import Any, Callable, Iterable, Iterator, Sequence
 import numpy as np
 
 from p2r_ros.errors import P2RError
-from p2r_ros.io.bag import BagTopics
+from p2r_ros.io.bag import CameraTopics
 
 REWARDS_HEADER = ['episode', 'step', 'stamp_ns', 'reward']
 SUMMARY_HEADER = ['episode', 'path', 'frames', 'return', 'rank']
@@ -58,7 +58,7 @@ class RescoreJob:
     path: str
     demo: str
     config: Any
-    topics: BagTopics = BagTopics()
+    topics: CameraTopics = CameraTopics()
     tolerance_s: float = 0.02
     write_bags: str | None = None
     sidecar: bool = False
@@ -316,7 +316,7 @@ def match_figure(demo_rgb: np.ndarray, demo_pts: np.ndarray, roll_rgb: np.ndarra
     return canvas
 
 
-def rescore(demo_path: str | Path, bags: Sequence[Path], out: Path, *, cfg: Any, topics: BagTopics,
+def rescore(demo_path: str | Path, bags: Sequence[Path], out: Path, *, cfg: Any, topics: CameraTopics,
             tolerance_s: float = 0.02, workers: int = 1, ray_address: str | None = None, top_k: int | None = None,
             write_bags: bool = False, sidecar: bool = False, plots: bool = True,
             on_result: Callable[[EpisodeResult], None] = lambda r: None) -> RescoreRun:

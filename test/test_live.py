@@ -15,10 +15,9 @@ from p2r_ros.core import EpisodeScorer, load_demo_npz, save_demo
 from p2r_ros.errors import DemoError
 from p2r_ros.io.bag import read_frames
 from p2r_ros.io.demo_source import load_demo
-from p2r_ros.live import LivePipeline, Topics
+from p2r_ros.live import LivePipeline
 
 S = 1_000_000_000
-TOPICS = Topics('/camera/color/image_raw', '/camera/depth/image_raw', '/camera/color/camera_info', '/camera/agent_mask')
 
 
 class Clock:
@@ -60,7 +59,7 @@ def rollout():
 class Rig:
     def __init__(self, demo_npz, **values):
         self.clock, self.sink = Clock(), Sink()
-        self.p = LivePipeline({'demo_path': str(demo_npz), **values}, topics=TOPICS, sink=self.sink,
+        self.p = LivePipeline({'demo_path': str(demo_npz), **values}, sink=self.sink,
                               clock=self.clock, threaded=False)
         assert self.p.wait_for_demo(), self.p.demo_error
 

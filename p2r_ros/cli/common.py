@@ -13,7 +13,7 @@ from typing import Any, Callable, NoReturn
 
 from p2r_ros.config import load_parameters_yaml, node_config, scorer_config, split_parameters
 from p2r_ros.errors import P2RError
-from p2r_ros.io.bag import BagTopics
+from p2r_ros.io.bag import CameraTopics
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -25,7 +25,7 @@ class ArgumentParser(argparse.ArgumentParser):
 
 def add_topic_flags(p: argparse.ArgumentParser, prefix: str = '') -> None:
     """--color-topic, --depth-topic, --camera-info-topic, --agent-mask-topic (defaults: the sim recorder's)."""
-    d = BagTopics()
+    d = CameraTopics()
     p.add_argument(f'--{prefix}color-topic', default=d.color, help=f'colour image topic (default {d.color})')
     p.add_argument(f'--{prefix}depth-topic', default=d.depth, help=f'depth topic, "" for none (default {d.depth})')
     p.add_argument(f'--{prefix}camera-info-topic', default=d.camera_info,
@@ -34,9 +34,9 @@ def add_topic_flags(p: argparse.ArgumentParser, prefix: str = '') -> None:
                    help=f'agent mask topic, "" for none (default {d.agent_mask})')
 
 
-def topics_from(args: argparse.Namespace, prefix: str = '') -> BagTopics:
+def topics_from(args: argparse.Namespace, prefix: str = '') -> CameraTopics:
     g = lambda name: getattr(args, prefix + name)  # noqa: E731
-    return BagTopics(color=g('color_topic'), depth=g('depth_topic'), camera_info=g('camera_info_topic'),
+    return CameraTopics(color=g('color_topic'), depth=g('depth_topic'), camera_info=g('camera_info_topic'),
                      agent_mask=g('agent_mask_topic'))
 
 

@@ -30,13 +30,17 @@ INFO_TYPE = 'sensor_msgs/msg/CameraInfo'
 
 
 @dataclass(frozen=True)
-class BagTopics:
-    """Topic names of a camera in a bag ("" turns an optional one off)."""
+class CameraTopics:
+    """Topic names of a camera: in a bag ("" turns an optional one off), or live (as resolved, for messages)."""
 
     color: str = '/camera/color/image_raw'
     depth: str = '/camera/depth/image_raw'
     camera_info: str = '/camera/color/camera_info'
     agent_mask: str = '/camera/agent_mask'
+
+    def of(self, role: str) -> str:
+        """The topic of a pairing role: 'color', 'depth', 'mask' or 'info'."""
+        return {'color': self.color, 'depth': self.depth, 'mask': self.agent_mask, 'info': self.camera_info}[role]
 
 
 def typestore() -> Any:
@@ -163,7 +167,7 @@ class BagFrameReader:
     messages about optional topics that are missing or unusable.
     """
 
-    def __init__(self, path: str | Path, topics: BagTopics = BagTopics(), *, tolerance_s: float = 0.02,
+    def __init__(self, path: str | Path, topics: CameraTopics = CameraTopics(), *, tolerance_s: float = 0.02,
                  use_depth: bool = True, use_agent_mask: bool = True, scalar_topics: Sequence[str] = ()) -> None:
         self.path = Path(path)
         self.topics = topics
@@ -381,7 +385,7 @@ class StreamingMcap:
         pass
 
 
-def read_frames(path: str | Path, topics: BagTopics = BagTopics(), **kwargs: Any) -> list[Frame]:
+def read_frames(path: str | Path, topics: CameraTopics = CameraTopics(), **kwargs: Any) -> list[Frame]:
     """All frames of a bag as a list (see :class:`BagFrameReader`)."""
     with BagFrameReader(path, topics, **kwargs) as reader:
         return list(reader.frames())

@@ -8,13 +8,13 @@ from typing import Any
 from p2r_ros.core.demo import load_demo_npz, prepare_demo
 from p2r_ros.core.types import DemoTracks, Frame
 from p2r_ros.errors import BagError, DemoError
-from p2r_ros.io.bag import BagFrameReader, BagTopics, is_bag, source_hash
+from p2r_ros.io.bag import BagFrameReader, CameraTopics, is_bag, source_hash
 from p2r_ros.io.video import is_video, iter_video, read_video
 
 _NOT_A_DEMO = 'pass a prepared .npz, a rosbag2 bag directory or a video file'
 
 
-def check_demo_source(path: str | Path, topics: BagTopics = BagTopics()) -> None:
+def check_demo_source(path: str | Path, topics: CameraTopics = CameraTopics()) -> None:
     """Raise :class:`DemoError` when ``path`` cannot be a demo; quick (nothing is prepared).
 
     A ``.npz`` is loaded (so its arrays are checked); a bag is opened and must hold the colour topic; a
@@ -47,7 +47,7 @@ def check_demo_source(path: str | Path, topics: BagTopics = BagTopics()) -> None
         raise DemoError(msg)
 
 
-def read_demo_frames(path: str | Path, topics: BagTopics = BagTopics(), *,
+def read_demo_frames(path: str | Path, topics: CameraTopics = CameraTopics(), *,
                      tolerance_s: float = 0.02) -> tuple[list[Frame], list[str]]:
     """Frames of a demo bag or video, and the problems met reading them."""
     p = Path(path)
@@ -68,7 +68,7 @@ def read_demo_frames(path: str | Path, topics: BagTopics = BagTopics(), *,
     raise DemoError(msg)
 
 
-def load_demo(path: str | Path, config: Any, topics: BagTopics = BagTopics(), *,
+def load_demo(path: str | Path, config: Any, topics: CameraTopics = CameraTopics(), *,
               tolerance_s: float = 0.02) -> DemoTracks:
     """A prepared demo from ``path``: read a ``.npz`` as is; prepare a bag or a video now."""
     p = Path(path)
