@@ -235,8 +235,8 @@ class LivePipeline:
         Changes that take effect at the next episode are gathered and applied together (one demo reload)
         at the next :meth:`tick` between episodes, or when the running episode ends.
         """
-        changed = {k: ALL_SPECS[k].validate(v) for k, v in changes.items()
-                   if k in ALL_SPECS and ALL_SPECS[k].validate(v) != self.values[k]}
+        valid = {k: ALL_SPECS[k].validate(v) for k, v in changes.items() if k in ALL_SPECS}
+        changed = {k: v for k, v in valid.items() if v != self.values[k]}
         if not changed:
             return []
         with self._lock:
@@ -291,13 +291,16 @@ class LivePipeline:
         self._take(self._pairer.add('info', 0, K, self.clock()))
 
     def _take(self, frames: list[PairedFrame]) -> None:
+        """Paired frames: the newest is remembered (a start may take it), and in an episode they are queued.
+
+        Not under the pipeline's lock, which the worker holds while it scores: receiving never waits for scoring.
+        A frame queued as an episode ends is dropped by the end or ignored by the worker.
+        """
         if not frames:
             return
-        with self._lock:
-            self.counters.frames_paired += len(frames)
-            self._latest = frames[-1]
-            wanted = self._episode is not None
-        if not wanted:
+        self.counters.frames_paired += len(frames)
+        self._latest = frames[-1]
+        if self._episode is None:
             return
         with self._cv:
             for f in frames:
@@ -388,7 +391,7 @@ class LivePipeline:
             ep, scorer, status = self._episode, self._scorer, self._demo_status
             running = ep is not None and ep.first_stamp_ns >= 0
             live = int(scorer.visible.sum()) if running and scorer is not None else 0
-        lat = np.array(self._latencies) if self._latencies else np.zeros(1)
+            lat = np.array(self._latencies) if self._latencies else np.zeros(1)  # the worker appends under the lock
         values: dict[str, Any] = {**self.counters.values(), 'live_points': live, 'episode_active': running,
                                   'episode_armed': ep is not None and not running, 'demo_status': status,
                                   'demo_path': self._node_cfg.demo_path,
