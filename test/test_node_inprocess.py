@@ -285,6 +285,18 @@ def test_param_set_takes_effect(harness, rollout):
     assert h.call(h.end).success
 
 
+def test_debug_image_switches_on_at_once(harness, rollout):
+    h = harness
+    got = []
+    h.peer.create_subscription(Image, f'{h.ns}/debug_image', got.append, 10)
+    [res] = h.param_set(publish_debug_image=True)
+    assert res.successful
+    _play(h, rollout[:3])
+    h.spin_until(lambda: len(got) == 3)
+    assert (got[0].width, got[0].height, got[0].encoding) == (128, 128, 'rgb8')
+    assert h.call(h.end).success
+
+
 def test_param_set_during_an_episode_applies_at_the_next(harness, rollout):
     h = harness
     _play(h, rollout[:2])

@@ -146,9 +146,11 @@ class StampPairer:
         """The companion of ``role`` for ``frame`` if it is final (None: none within tolerance), else _UNDECIDED."""
         stamp, tol = frame.stamp_ns, self.tolerance_ns
         best, best_dt = None, None
-        for s, payload in self._buffers[role]:
+        for s, payload in reversed(self._buffers[role]):  # in stamp order (a restart empties it): newest first
+            if s < stamp - tol:
+                break
             dt = abs(s - stamp)
-            if dt <= tol and (best_dt is None or dt < best_dt):
+            if dt <= tol and (best_dt is None or dt <= best_dt):  # '<=': of two as near, the one that came first
                 best, best_dt = payload, dt
         newest = self._newest[role]
         if best_dt is not None and newest is not None and newest - stamp >= best_dt:
