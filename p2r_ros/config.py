@@ -22,6 +22,8 @@ from p2r_ros.core.match import MATCHER_FACTORIES
 from p2r_ros.core.reward import REWARD_CLASSES
 from p2r_ros.core.track import TRACKER_FACTORIES
 from p2r_ros.errors import ConfigError
+from p2r_ros.io.bag import CameraTopics
+from p2r_ros.io.sync import DEFAULT_TOLERANCE_S
 
 TRACKERS = tuple(TRACKER_FACTORIES)
 MATCHERS = tuple(MATCHER_FACTORIES)
@@ -146,20 +148,18 @@ SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec('cotracker_checkpoint', '', 'Path to the CoTracker3 online checkpoint (scaled_online.pth).'),
 )
 
+_BAG = CameraTopics()  # the sim recorder's topics
 NODE_PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec('demo_path', '', 'Demo: a prepared .npz, a rosbag2 bag or a video file. A new path is checked before '
               'the change is accepted; the demo in use stays until the new one is ready.'),
-    ParamSpec('demo_color_topic', '/camera/color/image_raw', 'Colour topic when demo_path is a bag.'),
-    ParamSpec('demo_depth_topic', '/camera/depth/image_raw', 'Depth topic when demo_path is a bag ("" for '
-              'none).'),
-    ParamSpec('demo_camera_info_topic', '/camera/color/camera_info', 'CameraInfo topic when demo_path is '
-              'a bag.'),
-    ParamSpec('demo_agent_mask_topic', '/camera/agent_mask', 'Agent mask topic when demo_path is a bag '
-              '("" for none).'),
+    ParamSpec('demo_color_topic', _BAG.color, 'Colour topic when demo_path is a bag.'),
+    ParamSpec('demo_depth_topic', _BAG.depth, 'Depth topic when demo_path is a bag ("" for none).'),
+    ParamSpec('demo_camera_info_topic', _BAG.camera_info, 'CameraInfo topic when demo_path is a bag.'),
+    ParamSpec('demo_agent_mask_topic', _BAG.agent_mask, 'Agent mask topic when demo_path is a bag ("" for none).'),
     ParamSpec('use_depth', True, 'Subscribe to depth/image_raw and pair it with colour (not with point_dims 2d, '
               'which never reads depth). agent_mask is subscribed only while agent_occlusion is on with the lk '
               'tracker, the one user of a rollout mask.'),
-    ParamSpec('sync_tolerance_s', 0.02, 'Largest stamp difference at which depth and mask pair with a '
+    ParamSpec('sync_tolerance_s', DEFAULT_TOLERANCE_S, 'Largest stamp difference at which depth and mask pair with a '
               'colour image.', low=0.0, high=10.0, unit='s', applies=NOW),
     ParamSpec('sync_timeout_s', 0.5, 'How long a colour image waits for its depth, mask and camera_info before it '
               'is dropped.', low=0.0, high=60.0, unit='s', applies=NOW),

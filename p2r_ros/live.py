@@ -328,11 +328,10 @@ class LivePipeline:
                 what = 'running' if self._episode.first_stamp_ns >= 0 else 'armed (it starts on the next frame)'
                 return Answer(False, f'an episode is already {what}; call ~/end_episode first')
             now = self.clock()
-            fresh = self._latest is not None and (now - self._latest.received_ns) / 1e9 <= self._node_cfg.max_frame_age_s
-            if fresh:
-                frame = self._latest
+            latest = self._latest
+            if latest is not None and (now - latest.received_ns) / 1e9 <= self._node_cfg.max_frame_age_s:
                 try:
-                    return Answer(True, self._start_on(frame))
+                    return Answer(True, self._start_on(latest))
                 except P2RError as err:
                     return Answer(False, f'cannot start the episode: {err}')
             self._episode = _Episode(armed_ns=now, dropped_at_start=Counter(self.counters.dropped))
@@ -609,7 +608,8 @@ class LivePipeline:
             if paired.stamp_ns <= ep.first_stamp_ns:
                 self.counters.rejected['stamp'] += 1
                 ep.rejected += 1
-                ep.last_error = 'a frame is stamped no later than the episode\'s first frame; was the camera clock reset?'
+                ep.last_error = ('a frame is stamped no later than the episode\'s first frame; was the camera clock '
+                                 'reset?')
                 return
             try:
                 frame = self._to_frame(paired)

@@ -69,7 +69,8 @@ class RewardNode(Node):
         super().__init__(NODE_NAME, **kwargs)
         values = {s.name: self.declare_parameter(s.name, s.default, descriptor(s)).value for s in ALL_SPECS.values()}
         topics = CameraTopics(*(self.resolve_topic_name(name) for name in SUBSCRIPTIONS))
-        types = {'~/reward': Float32, '~/episode_return': Float32, '~/debug_image': Image, '/diagnostics': DiagnosticArray}
+        types = {'~/reward': Float32, '~/episode_return': Float32, '~/debug_image': Image,
+                 '/diagnostics': DiagnosticArray}
         self._pubs = {name: self.create_publisher(types[name], name, QOS[name]) for name in PUBLICATIONS}
         self.pipeline = LivePipeline(values, topics=topics, sink=self)
         self.add_on_set_parameters_callback(self._check_parameters)

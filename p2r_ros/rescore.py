@@ -30,6 +30,7 @@ import numpy as np
 
 from p2r_ros.errors import P2RError
 from p2r_ros.io.bag import CameraTopics
+from p2r_ros.io.sync import DEFAULT_TOLERANCE_S
 
 REWARDS_HEADER = ['episode', 'step', 'stamp_ns', 'reward']
 SUMMARY_HEADER = ['episode', 'path', 'frames', 'return', 'rank']
@@ -59,7 +60,7 @@ class RescoreJob:
     demo: str
     config: Any
     topics: CameraTopics = CameraTopics()
-    tolerance_s: float = 0.02
+    tolerance_s: float = DEFAULT_TOLERANCE_S
     write_bags: str | None = None
     sidecar: bool = False
 
@@ -317,7 +318,8 @@ def match_figure(demo_rgb: np.ndarray, demo_pts: np.ndarray, roll_rgb: np.ndarra
 
 
 def rescore(demo_path: str | Path, bags: Sequence[Path], out: Path, *, cfg: Any, topics: CameraTopics,
-            tolerance_s: float = 0.02, workers: int = 1, ray_address: str | None = None, top_k: int | None = None,
+            tolerance_s: float = DEFAULT_TOLERANCE_S, workers: int = 1, ray_address: str | None = None,
+            top_k: int | None = None,
             write_bags: bool = False, sidecar: bool = False, plots: bool = True,
             on_result: Callable[[EpisodeResult], None] = lambda r: None) -> RescoreRun:
     """Score ``bags`` (:func:`p2r_ros.io.bag.find_bags` expands folders) against the demo and write the outputs

@@ -241,12 +241,12 @@ def test_lk_window_tracks_like_the_whole_frame_and_crops_large_frames():
         def roi(self, points, w, h):
             return 0, 0, w, h
 
+    LK = dict(window_px=9, levels=2, fb_threshold_px=1.0, agent_mask_dilate_px=2, use_agent_mask=True)
     frames = read_frames(BAGS / 'drawer-open-v3' / 'rollout_000')[:20]
     ys, xs = np.mgrid[30:100:8j, 30:100:8j]
     pts = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.float32)
-    a, va = track_sequence(LucasKanadeTracker(window_px=9, levels=2, fb_threshold_px=1.0, agent_mask_dilate_px=2, use_agent_mask=True), frames, pts)
-    b, vb = track_sequence(WholeFrame(window_px=9, levels=2, fb_threshold_px=1.0, agent_mask_dilate_px=2,
-                                      use_agent_mask=True), frames, pts)
+    a, va = track_sequence(LucasKanadeTracker(**LK), frames, pts)
+    b, vb = track_sequence(WholeFrame(**LK), frames, pts)
     assert np.array_equal(a, b) and np.array_equal(va, vb)
-    x0, y0, x1, y1 = LucasKanadeTracker(window_px=9, levels=2, fb_threshold_px=1.0, agent_mask_dilate_px=2, use_agent_mask=True).roi(np.array([[300.0, 200.0], [340.0, 230.0]]), 640, 480)
+    x0, y0, x1, y1 = LucasKanadeTracker(**LK).roi(np.array([[300.0, 200.0], [340.0, 230.0]]), 640, 480)
     assert (x0 % 4, y0 % 4) == (0, 0) and x0 <= 300 - 68 and x1 >= 341 + 68 and (x1 - x0) * (y1 - y0) < 0.2 * 640 * 480

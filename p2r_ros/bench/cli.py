@@ -29,7 +29,8 @@ def _generate(data: Path, tier: str, episodes: int, demos: int) -> None:
     specs = plan_dataset(DEFAULT_TASKS, episodes, out, demos=demos, stride=2, **extra)
     errors = [r for r in build_dataset(specs, out, workers=2) if 'error' in r]
     if errors:
-        msg = f'{len(errors)} episode(s) of tier {tier} failed to record; the first: {errors[0]["path"]}: {errors[0]["error"]}'
+        first = errors[0]
+        msg = f'{len(errors)} episode(s) of tier {tier} failed to record; the first: {first["path"]}: {first["error"]}'
         raise P2RError(msg)
 
 

@@ -59,7 +59,8 @@ class Progress:
 
 @cli_errors('p2r-rescore')
 def main(argv: list[str] | None = None) -> int:
-    parser = ArgumentParser(prog='p2r-rescore', description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(prog='p2r-rescore', description=__doc__,
+                            formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('episodes', nargs='+', help='rosbag2 bags, or folders holding bags')
     parser.add_argument('--demo', required=True, help='prepared .npz, demo bag or video')
     parser.add_argument('--out', required=True, help='output folder')

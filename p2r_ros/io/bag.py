@@ -22,7 +22,7 @@ import numpy as np
 from p2r_ros.core.types import Frame
 from p2r_ros.errors import BagError, InputError
 from p2r_ros.io import images
-from p2r_ros.io.sync import PairedFrame, StampPairer
+from p2r_ros.io.sync import DEFAULT_TOLERANCE_S, PairedFrame, StampPairer
 
 IMAGE_TYPE = 'sensor_msgs/msg/Image'
 COMPRESSED_TYPE = 'sensor_msgs/msg/CompressedImage'
@@ -167,7 +167,8 @@ class BagFrameReader:
     messages about optional topics that are missing or unusable.
     """
 
-    def __init__(self, path: str | Path, topics: CameraTopics = CameraTopics(), *, tolerance_s: float = 0.02,
+    def __init__(self, path: str | Path, topics: CameraTopics = CameraTopics(), *,
+                 tolerance_s: float = DEFAULT_TOLERANCE_S,
                  use_depth: bool = True, use_agent_mask: bool = True, scalar_topics: Sequence[str] = ()) -> None:
         self.path = Path(path)
         self.topics = topics

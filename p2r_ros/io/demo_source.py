@@ -8,6 +8,7 @@ from typing import Any
 from p2r_ros.core.demo import load_demo_npz, prepare_demo
 from p2r_ros.core.types import DemoTracks, Frame
 from p2r_ros.errors import BagError, DemoError
+from p2r_ros.io.sync import DEFAULT_TOLERANCE_S
 from p2r_ros.io.bag import BagFrameReader, CameraTopics, is_bag, source_hash
 from p2r_ros.io.video import is_video, iter_video, read_video
 
@@ -48,7 +49,7 @@ def check_demo_source(path: str | Path, topics: CameraTopics = CameraTopics()) -
 
 
 def read_demo_frames(path: str | Path, topics: CameraTopics = CameraTopics(), *,
-                     tolerance_s: float = 0.02) -> tuple[list[Frame], list[str]]:
+                     tolerance_s: float = DEFAULT_TOLERANCE_S) -> tuple[list[Frame], list[str]]:
     """Frames of a demo bag or video, and the problems met reading them."""
     p = Path(path)
     if not p.exists():
@@ -69,7 +70,7 @@ def read_demo_frames(path: str | Path, topics: CameraTopics = CameraTopics(), *,
 
 
 def load_demo(path: str | Path, config: Any, topics: CameraTopics = CameraTopics(), *,
-              tolerance_s: float = 0.02) -> DemoTracks:
+              tolerance_s: float = DEFAULT_TOLERANCE_S) -> DemoTracks:
     """A prepared demo from ``path``: read a ``.npz`` as is; prepare a bag or a video now."""
     p = Path(path)
     if p.suffix == '.npz':

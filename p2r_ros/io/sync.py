@@ -30,6 +30,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 COMPANIONS = ('depth', 'mask')
+#: The default pairing tolerance (s), the default of the ``sync_tolerance_s`` parameter (p2r_ros.config).
+DEFAULT_TOLERANCE_S = 0.02
 #: Causes under which :attr:`StampPairer.dropped` counts colour images it gave up on.
 DROP_CAUSES = ('unpaired_depth', 'unpaired_mask', 'no_camera_info', 'pairing_backlog')
 
