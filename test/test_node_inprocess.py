@@ -15,7 +15,8 @@ import pytest
 import rclpy
 from conftest import BAGS, ROOT
 from rcl_interfaces.msg import ParameterType
-from rcl_interfaces.srv import DescribeParameters, GetParameters, ListParameters, SetParameters
+from rcl_interfaces.srv import (DescribeParameters, GetParameters, ListParameters, SetParameters,
+                                SetParametersAtomically)
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -344,6 +345,22 @@ def test_describe_dump_and_load(harness):
     assert described[names.index('tracker')].additional_constraints == 'one of: lk, cotracker'
     assert described[names.index('grid_size')].integer_range[0].to_value == 100
     assert described[names.index('sync_tolerance_s')].type == ParameterType.PARAMETER_DOUBLE
+
+
+def test_set_parameters_atomically(harness, tmp_path):
+    """All or nothing: one bad value refuses the whole set; a good set reloads the demo once."""
+    h = harness
+    msgs = lambda **kw: [Parameter(k, value=v).to_parameter_msg() for k, v in kw.items()]  # noqa: E731
+    loads = h.node.pipeline.counters.demo_loads
+    res = h.service(SetParametersAtomically, 'set_parameters_atomically',
+                    parameters=msgs(grid_size=20, demo_path=str(tmp_path / 'missing.npz'))).result
+    assert not res.successful and 'does not exist' in res.reason
+    assert h.node.get_parameter('grid_size').value == 32
+    res = h.service(SetParametersAtomically, 'set_parameters_atomically',
+                    parameters=msgs(grid_size=20, lk_levels=3, max_frame_age_s=2.0)).result
+    assert res.successful
+    h.spin_for(0.3)
+    assert h.node.pipeline.counters.demo_loads == loads + 1 and h.node.get_parameter('grid_size').value == 20
 
 
 def test_shipped_config_applies_under_a_namespace(demo_npz, tmp_path):
