@@ -1,20 +1,31 @@
-"""What the command-line tools share: config loading, topic flags, and turning errors into one line."""
+"""What the command-line tools share: config loading, topic flags, and turning errors into one line.
+
+As in ros2cli, the commands (``cli/``) parse arguments, call the library and print; the work lives in
+library modules (:mod:`p2r_ros.rescore`, :mod:`p2r_ros.sim.dataset`, :mod:`p2r_ros.core`).
+"""
 
 from __future__ import annotations
 
 import argparse
 import functools
 import sys
-from typing import Any, Callable
+from typing import Any, Callable, NoReturn
 
 from p2r_ros.config import load_parameters_yaml, node_config, scorer_config, split_parameters
 from p2r_ros.errors import P2RError
-from p2r_ros.io.bag import BagTopics
+from p2r_ros.io.bag import CameraTopics
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse with a bad argument reported in one line (``prog: error: ...``), exit status 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f'{self.prog}: error: {message} (see {self.prog} --help)\n')
 
 
 def add_topic_flags(p: argparse.ArgumentParser, prefix: str = '') -> None:
     """--color-topic, --depth-topic, --camera-info-topic, --agent-mask-topic (defaults: the sim recorder's)."""
-    d = BagTopics()
+    d = CameraTopics()
     p.add_argument(f'--{prefix}color-topic', default=d.color, help=f'colour image topic (default {d.color})')
     p.add_argument(f'--{prefix}depth-topic', default=d.depth, help=f'depth topic, "" for none (default {d.depth})')
     p.add_argument(f'--{prefix}camera-info-topic', default=d.camera_info,
@@ -23,9 +34,9 @@ def add_topic_flags(p: argparse.ArgumentParser, prefix: str = '') -> None:
                    help=f'agent mask topic, "" for none (default {d.agent_mask})')
 
 
-def topics_from(args: argparse.Namespace, prefix: str = '') -> BagTopics:
+def topics_from(args: argparse.Namespace, prefix: str = '') -> CameraTopics:
     g = lambda name: getattr(args, prefix + name)  # noqa: E731
-    return BagTopics(color=g('color_topic'), depth=g('depth_topic'), camera_info=g('camera_info_topic'),
+    return CameraTopics(color=g('color_topic'), depth=g('depth_topic'), camera_info=g('camera_info_topic'),
                      agent_mask=g('agent_mask_topic'))
 
 
@@ -62,7 +73,8 @@ def configs_from(args: argparse.Namespace) -> tuple[Any, Any]:
 
 
 def cli_errors(prog: str) -> Callable[[Callable[..., int]], Callable[..., int]]:
-    """Decorate a main(): a P2RError becomes one line on stderr and exit status 2."""
+    """Decorate a main(): a P2RError becomes one line on stderr and exit status 2, and the exit of argparse
+    (a bad argument, ``--help``) a return value, so that ``main(argv)`` returns in every case."""
 
     def deco(fn: Callable[..., int]) -> Callable[..., int]:
         @functools.wraps(fn)
@@ -75,6 +87,8 @@ def cli_errors(prog: str) -> Callable[[Callable[..., int]], Callable[..., int]]:
             except KeyboardInterrupt:
                 print(f'{prog}: interrupted', file=sys.stderr)
                 return 130
+            except SystemExit as done:
+                return done.code if isinstance(done.code, int) else (0 if done.code is None else 2)
 
         return wrapper
 
