@@ -85,7 +85,7 @@ def evaluate_demo(demo_path: Path, rollout_paths: list[Path], config: Any) -> di
     check_frames(frames)
     moved = truth.moved_bodies
     use_3d = demo_uses_3d(frames, config)
-    sel = select_seeds(frames, config, use_3d=use_3d)
+    sel = select_seeds(frames, config)
     seed_body = truth.body_at(sel.seeds)
     # The oracle's selection: the grid's seeds on moved bodies (extra seeds depend on the method).
     grid = np.arange(len(sel.seeds)) < config.grid_size ** 2

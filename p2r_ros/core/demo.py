@@ -8,6 +8,7 @@ a node starts without re-tracking.
 from __future__ import annotations
 
 import json
+import os
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -291,27 +292,46 @@ def _demo_tracker(config: Any, *, max_agent_share: float = 0.25) -> Any:
     return make_tracker(config)
 
 
-def select_seeds(frames: Sequence[Frame], config: Any, *, use_3d: bool | None = None) -> SeedSelection:
+def demo_has_depth(frames: Sequence[Frame], config: Any) -> bool:
+    """Whether every demo frame has depth and intrinsics, and some of the depth is valid."""
+    return all(f.has_3d for f in frames) and any(
+        valid_depth_fraction(f.depth, min_depth=config.min_depth_m, max_depth=config.max_depth_m) > 0 for f in frames)
+
+
+def select_seeds(frames: Sequence[Frame], config: Any) -> SeedSelection:
     """Seed the first demo frame, track every seed through the demo and decide which to keep.
 
-    With ``point_selection: rigid`` and an RGB-D demo (``use_3d``), the objects are found as rigid
-    motions (:func:`p2r_ros.core.objects.find_objects`) and extra seeds go into the region that
-    changed; otherwise tracks that move and are not the agent's are kept (:func:`select_task_points`).
+    With ``point_selection: rigid`` and an RGB-D demo (whatever ``point_dims`` scores in), the objects are found as rigid
+    motions (:func:`_rigid_selection`); where none is found, or none passes its check against the demo
+    played backward, and with ``point_selection: motion``, tracks that move and are not the agent's are
+    kept (:func:`select_task_points`).
     """
     frames = list(frames)
+    if config.point_selection == 'rigid' and demo_has_depth(frames, config):
+        sel = _rigid_selection(frames, config)
+        if sel.keep.any():
+            return sel
+        counts = sel.counts
+    else:
+        counts = {}
     h, w = frames[0].size
     seeds = grid_points(h, w, config.grid_size)
-    if use_3d is None:
-        use_3d = demo_uses_3d(frames, config)
-    rigid = config.point_selection == 'rigid' and use_3d
-    if not rigid:
-        tracks, visible = track_sequence(make_tracker(config), frames, seeds)
-        keep, counts = select_task_points(tracks, visible, [f.agent_mask for f in frames], config, frames=frames)
-        return SeedSelection(seeds, tracks, visible, keep, counts)
+    tracks, visible = track_sequence(make_tracker(config), frames, seeds)
+    keep, motion_counts = select_task_points(tracks, visible, [f.agent_mask for f in frames], config, frames=frames)
+    if counts:
+        motion_counts['fallback_motion'] = 1
+        motion_counts.update({k: v for k, v in counts.items() if k.startswith('rigid_')})
+    return SeedSelection(seeds, tracks, visible, keep, motion_counts)
+
+
+def _find_objects(frames: Sequence[Frame], config: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, Any, dict[str, int]]:
+    """Seeds (the grid and dense seeds where the scene changed), their occlusion-aware tracks and
+    visibility, the rigid objects among them (:func:`p2r_ros.core.objects.find_objects`) and counts."""
     from p2r_ros.core.objects import find_objects
 
+    h, w = frames[0].size
     extra = dense_seeds(changed_region(frames, config), w / config.grid_size)
-    seeds = np.vstack([seeds, extra]).astype(np.float32)
+    seeds = np.vstack([grid_points(h, w, config.grid_size), extra]).astype(np.float32)
     tracks, visible = track_sequence(_demo_tracker(config), frames, seeds)
     masks = [f.agent_mask for f in frames]
     have_masks = config.use_agent_mask and all(m is not None for m in masks)
@@ -320,31 +340,55 @@ def select_seeds(frames: Sequence[Frame], config: Any, *, use_3d: bool | None = 
     proposals = [(tracks, visible)]
     if have_masks and config.tracker == 'lk':
         proposals.append(track_sequence(_demo_tracker(config, max_agent_share=2.0), frames, seeds))
-    H = len(frames)
-    onset = max(1, int(round(config.agent_heuristic_fraction * (H - 1))))
-    disp = np.linalg.norm(tracks - tracks[0:1], axis=2)
     if have_masks:
         agent = mask_at(dilate_mask(masks[0], config.agent_mask_dilate_px), seeds)
     else:
+        onset = max(1, int(round(config.agent_heuristic_fraction * (len(frames) - 1))))
+        disp = np.linalg.norm(tracks - tracks[0:1], axis=2)
         agent = disp[: onset + 1].max(axis=0) > max(config.min_motion_px, 1.0)
     objects = find_objects(frames, seeds, tracks, visible, agent, config, proposals=proposals)
-    if not (objects.group >= 0).any():
-        # No rigid motion stands out (an object that moves a few pixels, mostly under the gripper):
-        # keep the moving tracks, as the motion selection does, on the occlusion-aware tracks.
-        keep, counts = select_task_points(tracks, visible, masks, config, frames=frames)
-        counts.update({'dense_seeds': int(len(extra)), 'rigid_objects': 0, 'fallback_motion': 1})
-        return SeedSelection(seeds, tracks, visible, keep, counts)
+    counts = {'seeded': int(len(seeds)), 'dense_seeds': int(len(extra)), 'dropped_agent': int(agent.sum()),
+              **{f'rigid_{k}': v for k, v in objects.counts.items()}, 'agent_from_masks': int(have_masks)}
+    return seeds, tracks, visible, objects, counts
+
+
+#: A rigid object passes the backward check when this share of its points, where its motion puts
+#: them at the end, lies on an object that the demo played backward finds in its last frame.
+MIN_BACKWARD_AGREEMENT = 0.5
+
+
+def _rigid_selection(frames: Sequence[Frame], config: Any) -> SeedSelection:
+    """The points on the demo's rigid objects, each object checked against the demo played backward.
+
+    An object's motion can lose it while the agent covers it, and then its goal (where its points are
+    at the end) is wrong although its points are right. Played backward, the demo starts from that
+    goal: the objects found that way lie, in the demo's last frame, where the forward motion must
+    have put its points. An object whose goal is not there (:data:`MIN_BACKWARD_AGREEMENT`) is dropped.
+    """
+    seeds, tracks, visible, objects, counts = _find_objects(frames, config)
     keep = objects.group >= 0
+    if keep.any() and os.environ.get('P2R_BACKCHECK', '1') == '1':
+        back_seeds, _, _, back, _ = _find_objects(frames[::-1], config)
+        h, w = frames[0].size
+        found = np.zeros((h, w), np.uint8)
+        pts = np.rint(back_seeds[back.group >= 0]).astype(int)
+        found[np.clip(pts[:, 1], 0, h - 1), np.clip(pts[:, 0], 0, w - 1)] = 1
+        reach = max(1, int(np.ceil(w / config.grid_size)))
+        found = cv2.dilate(found, np.ones((2 * reach + 1, 2 * reach + 1), np.uint8)) > 0
+        rejected = 0
+        for g in np.unique(objects.group[keep]):
+            members = objects.group == g
+            if mask_at(found, objects.tracks_2d[-1, members]).mean() < MIN_BACKWARD_AGREEMENT:
+                keep &= ~members
+                rejected += 1
+        counts['rigid_backward_rejected'] = rejected
     for g in np.unique(objects.group[keep]):
-        members = np.flatnonzero(objects.group == g)
-        drop = np.setdiff1d(members, members[_spread(seeds[members], config.max_demo_points)])
-        keep[drop] = False
+        members = np.flatnonzero(keep & (objects.group == g))
+        keep[np.setdiff1d(members, members[_spread(seeds[members], config.max_demo_points)])] = False
     group = np.where(keep, objects.group, -1)
     out_tracks = np.where(keep[None, :, None], objects.tracks_2d, tracks).astype(np.float32)
     out_visible = np.where(keep[None, :], objects.visible, visible)
-    counts = {'seeded': int(len(seeds)), 'dense_seeds': int(len(extra)), 'dropped_agent': int(agent.sum()),
-              **{f'rigid_{k}': v for k, v in objects.counts.items()}, 'kept': int(keep.sum()),
-              'agent_from_masks': int(have_masks)}
+    counts['kept'] = int(keep.sum())
     return SeedSelection(seeds, out_tracks, out_visible, keep, counts, group=group, tracks_3d=objects.tracks_3d)
 
 
@@ -358,7 +402,7 @@ def prepare_demo(frames: Sequence[Frame], config: Any, *, source: dict[str, Any]
     """
     frames = check_frames(frames)
     use_3d = demo_uses_3d(frames, config)
-    return demo_from_selection(frames, select_seeds(frames, config, use_3d=use_3d), config, use_3d=use_3d,
+    return demo_from_selection(frames, select_seeds(frames, config), config, use_3d=use_3d,
                                source=source)
 
 

@@ -45,6 +45,9 @@ MIN_MEMBERS = 3
 #: The largest rotation (rad) and translation (m) of one Gauss-Newton step of :func:`refine_motion`.
 MAX_STEP_RAD = 0.1
 MAX_STEP_M = 0.02
+#: Tracked positions farther than this from where the motion puts a point are not used (the depth's
+#: pairs have a gate that shrinks with the iterations; tracks are robust-weighted instead).
+TRACK_GATE_M = 0.15
 #: An object's motion must still put most of its points on their surface at the end of the demo.
 MIN_END_SUPPORT = 0.5
 
@@ -229,7 +232,7 @@ def _align_frame(depth: np.ndarray, normals: np.ndarray, X0: np.ndarray, normals
                 J_list.append(np.hstack([np.cross(Pk, nk), nk]))
                 r_list.append(((Pk - Yk) * nk).sum(axis=1))
         if seen.any():
-            near = seen & (np.linalg.norm(P - np.where(seen[:, None], measured, P), axis=1) < gate)
+            near = seen & (np.linalg.norm(P - np.where(seen[:, None], measured, P), axis=1) < TRACK_GATE_M)
             if near.any():
                 Pm, L = P[near], measured[near]
                 J = np.concatenate([-_skew(Pm), np.broadcast_to(np.eye(3), (len(Pm), 3, 3))], axis=2)

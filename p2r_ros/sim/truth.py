@@ -155,22 +155,18 @@ class SceneTruth:
         return uv, z, self._visible(frame, uv, z, body)
 
     def _visible(self, frame: int, uv: np.ndarray, z: np.ndarray, body: np.ndarray) -> np.ndarray:
-        """A point is seen where any pixel of its bilinear neighbourhood shows its body at its depth."""
+        """A point is seen where its nearest pixel shows its body at its depth."""
         h, w = self.size
         vis = np.zeros(len(body), bool)
-        ok = np.isfinite(uv).all(axis=1) & (z > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] <= w - 0.5) \
-            & (uv[:, 1] >= -0.5) & (uv[:, 1] <= h - 0.5)
+        u, v = np.rint(uv[:, 0]), np.rint(uv[:, 1])
+        ok = np.isfinite(u) & np.isfinite(v) & (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
         if not ok.any():
             return vis
         idx = np.flatnonzero(ok)
-        seg, depth = self.segmentation[frame], self.depth[frame]
+        uu, vv = u[idx].astype(int), v[idx].astype(int)
+        d = self.depth[frame][vv, uu].astype(np.float64)
         tol = DEPTH_TOLERANCE_M + DEPTH_TOLERANCE_FRACTION * z[idx]
-        for du in (0, 1):
-            for dv in (0, 1):
-                u = np.clip(np.floor(uv[idx, 0]).astype(int) + du, 0, w - 1)
-                v = np.clip(np.floor(uv[idx, 1]).astype(int) + dv, 0, h - 1)
-                d = depth[v, u].astype(np.float64)
-                vis[idx] |= (seg[v, u].astype(int) - 1 == body[idx]) & (np.abs(d - z[idx]) <= tol)
+        vis[idx] = (self.segmentation[frame][vv, uu].astype(int) - 1 == body[idx]) & (np.abs(d - z[idx]) <= tol)
         return vis
 
     def tracks(self, points: np.ndarray, frame: int = 0) -> TrueTracks:

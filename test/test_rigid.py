@@ -1,0 +1,76 @@
+"""Rigid motions of point groups (p2r_ros.core.rigid) and the objects a demo moves (p2r_ros.core.objects)."""
+
+from __future__ import annotations
+
+import numpy as np
+from synthetic import episode
+
+from p2r_ros.config import scorer_config
+from p2r_ros.core.rigid import RigidFilter, kabsch, kabsch_batch, ransac_rigid
+
+
+def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    k = np.asarray(axis, float) / np.linalg.norm(axis)
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(angle) * Kx + (1 - np.cos(angle)) * Kx @ Kx
+
+
+def test_kabsch_recovers_a_motion_and_batches_agree():
+    rng = np.random.default_rng(0)
+    P = rng.normal(size=(10, 3))
+    R, t = _rotation([1, 2, 3], 0.7), np.array([0.1, -0.2, 0.3])
+    Rf, tf = kabsch(P, P @ R.T + t)
+    np.testing.assert_allclose(Rf, R, atol=1e-9)
+    np.testing.assert_allclose(tf, t, atol=1e-9)
+    Rb, tb = kabsch_batch(P[None, :3], (P @ R.T + t)[None, :3])
+    np.testing.assert_allclose(Rb[0], R, atol=1e-9)
+    np.testing.assert_allclose(tb[0], t, atol=1e-9)
+
+
+def test_ransac_rigid_ignores_outliers():
+    rng = np.random.default_rng(1)
+    P = rng.uniform(-0.2, 0.2, size=(40, 3)) + [0, 0, 1.0]
+    R, t = _rotation([0, 1, 0], 0.3), np.array([0.05, 0.0, 0.02])
+    Q = P @ R.T + t
+    Q[:12] += rng.uniform(0.1, 0.3, size=(12, 3))  # dragged off
+    Rf, tf, inl = ransac_rigid(P, Q, 0.01)
+    assert inl[12:].all() and not inl[:12].any()
+    np.testing.assert_allclose(Rf, R, atol=1e-9)
+
+
+def test_rigid_filter_keeps_each_group_to_its_motion():
+    rng = np.random.default_rng(2)
+    first = rng.uniform(-0.1, 0.1, size=(30, 3)) + [0.0, 0.0, 1.0]
+    groups = np.array([0] * 12 + [1] * 12 + [-1] * 6)
+    filt = RigidFilter(first, groups, threshold_m=0.02)
+    for step in range(1, 6):
+        R0, t0 = _rotation([0, 0, 1], 0.05 * step), np.array([0.01 * step, 0.0, 0.0])
+        t1 = np.array([0.0, -0.02 * step, 0.0])
+        truth = first.copy()
+        truth[:12] = first[:12] @ R0.T + t0
+        truth[12:24] = first[12:24] + t1
+        measured = truth.copy()
+        measured[[0, 1, 13]] += 0.2          # dragged by the arm
+        measured[[5, 20]] = np.nan           # in a depth hole
+        valid = np.ones(30, bool)
+        valid[2] = False                     # hidden
+        out = filt.step(measured, valid)
+        np.testing.assert_allclose(out.points[:24], truth[:24], atol=1e-9)
+        np.testing.assert_allclose(out.points[24:], measured[24:], atol=1e-12)  # no group: as measured
+        assert not out.inliers[[0, 1, 2, 5, 13, 20]].any() and out.inliers[[3, 4, 14]].all()
+
+
+def test_rigid_selection_finds_the_moving_object_of_a_synthetic_rgbd_demo():
+    from p2r_ros.core.demo import select_seeds
+
+    frames, truth = episode((30.0, 40.0), (80.0, 50.0), n=20)
+    cfg = scorer_config(grid_size=20)
+    sel = select_seeds(frames, cfg, use_3d=True)
+    assert sel.group is not None and sel.counts['rigid_objects'] >= 1
+    first = sel.seeds[sel.keep]
+    x, y = first[:, 0] - truth[0, 0], first[:, 1] - truth[0, 1]
+    on_object = (x >= -1) & (x < 29) & (y >= -1) & (y < 29)
+    assert sel.keep.sum() >= 10 and on_object.mean() >= 0.9
+    # Kept tracks follow the object to its end position.
+    moved = sel.tracks[-1, sel.keep] - sel.tracks[0, sel.keep]
+    np.testing.assert_allclose(np.median(moved, axis=0), truth[-1] - truth[0], atol=1.0)
