@@ -11,8 +11,14 @@
     matcher: "sift"
     alignment: "auto"
     reward: "goal_distance"
-    point_dims: "auto"
+    point_dims: "2d"
     use_agent_mask: true
+    point_selection: "rigid"
+    max_demo_points: 48
+    rigid_filter: true
+    rigid_filter_threshold_m: 0.02
+    depth_tolerance_m: 0.005
+    depth_tolerance_fraction: 0.005
     agent_occlusion: false
     agent_mask_dilate_px: 2
     min_motion_px: 2.0

@@ -103,15 +103,18 @@ SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
               'and translation2d for 2-D points.', choices=ALIGNMENTS),
     ParamSpec('reward', 'goal_distance', 'Reward formula: the paper\'s goal distance (eq. 1) or an '
               'ablation variant.', choices=REWARDS),
-    ParamSpec('point_dims', 'auto', 'Point dimension: auto uses 3-D when both demo and rollout have '
-              'depth and intrinsics, else 2-D; 3d refuses frames without them; 2d never reads depth.',
+    ParamSpec('point_dims', '2d', 'Point dimension of the reward: 2d scores in pixels and never reads the '
+              'rollout\'s depth (measured best on the benchmark, tiers A and D: docs/benchmark_findings.md); auto '
+              'uses 3-D when both demo and rollout have depth and intrinsics, else 2-D; 3d refuses frames '
+              'without them. A demo\'s depth, where it has it, still chooses its points (point_selection).',
               choices=POINT_DIMS),
     ParamSpec('use_agent_mask', True, 'Use the demo\'s agent masks where it has them: drop demo points on the '
               'agent in the first frame, and take the agent covering a demo point for occlusion (the '
               'motion-onset heuristic applies with or without masks). Rollouts never need masks.'),
-    ParamSpec('point_selection', 'rigid', 'How demo points are chosen: rigid finds the objects that move '
-              'rigidly in 3-D (RGB-D demos; a 2-D demo falls back to motion), motion keeps tracks that move '
-              'and are not the agent\'s (docs/benchmark_findings.md).', choices=POINT_SELECTIONS),
+    ParamSpec('point_selection', 'rigid', 'How demo points are chosen: rigid keeps the points on the objects '
+              'that move rigidly in 3-D, each checked against the demo played backward (RGB-D demos); where it '
+              'finds none, and with motion, tracks that move and are not the agent\'s are kept '
+              '(docs/benchmark_findings.md).', choices=POINT_SELECTIONS),
     ParamSpec('max_demo_points', 48, 'The rigid selection keeps at most this many points per object, spread '
               'over it (more cost more tracking per rollout frame).', low=3, high=10000),
     ParamSpec('rigid_filter', True, 'In 3-D episodes, keep the rollout\'s points to the rigid motion of the demo '

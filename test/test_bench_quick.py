@@ -12,9 +12,12 @@ from p2r_ros.bench.quality import evaluate_task
 
 @pytest.mark.parametrize('task', TASKS)
 def test_success_ranks_above_failure(task):
-    res = evaluate_task(str(BAGS / task), ('p2r', 'oracle', 'env', 'pixel_mse'))
+    # With four rollouts a task, the 3-D configuration ranks these bags; the 2-D default swaps one pair
+    # on button-press and door-open here (docs/benchmark_findings.md: on tier D's 324 rollouts from this
+    # camera, 2-D ranks better).
+    res = evaluate_task(str(BAGS / task), ('p2r', 'p2r_3d', 'oracle', 'env', 'pixel_mse'))
     assert res['rollouts'] == 4 and res['successes'] == 2 and not res['errors']
-    assert res['methods']['p2r']['all']['ap'] == pytest.approx(1.0)
+    assert res['methods']['p2r_3d']['all']['ap'] == pytest.approx(1.0)
     assert res['methods']['env']['all']['spearman_episode'] == pytest.approx(1.0)
     assert len(res['methods']['p2r']['gap']) == 50
 
@@ -35,7 +38,9 @@ def test_overrides_apply_under_each_methods_own():
 
     same = lambda a, b: json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)  # noqa: E731 (NaN == NaN)
     task = str(BAGS / TASKS[0])
-    with_set = evaluate_task(task, ('p2r', 'p2r_ncc'), overrides={'point_dims': '2d', 'matcher': 'sift'})
-    assert same(with_set['methods']['p2r'], evaluate_task(task, ('p2r_2d',))['methods']['p2r_2d'])
-    # The method's own parameters win: p2r_ncc stays on ncc.
-    assert same(with_set['methods']['p2r_ncc'], evaluate_task(task, ('p2r_2d_ncc',))['methods']['p2r_2d_ncc'])
+    with_set = evaluate_task(task, ('p2r', 'p2r_motion'), overrides={'point_selection': 'rigid', 'matcher': 'ncc'})
+    assert same(with_set['methods']['p2r'], evaluate_task(task, ('p2r_ncc',))['methods']['p2r_ncc'])
+    # The method's own parameters win: p2r_motion keeps the motion selection, and takes ncc.
+    motion_ncc = evaluate_task(task, ('p2r_motion',), overrides={'matcher': 'ncc'})['methods']['p2r_motion']
+    assert same(with_set['methods']['p2r_motion'], motion_ncc)
+    assert not same(with_set['methods']['p2r_motion'], with_set['methods']['p2r'])

@@ -47,7 +47,8 @@ def test_demo_keeps_object_points_and_drops_agent_and_stationary(demo_frames):
     frames, truth = demo_frames
     demo = prepare_demo(frames, scorer_config(grid_size=GRID))
     counts = demo.metadata['counts']
-    assert counts['dropped_agent'] > 0 and counts['dropped_stationary'] > 0
+    # The rigid selection counts the background it left as static, the motion selection as stationary.
+    assert counts['dropped_agent'] > 0 and counts.get('rigid_static', counts.get('dropped_stationary', 0)) > 0
     first = demo.tracks_2d[0]
     on_object = _inside(first, START, -1.0)
     assert on_object.mean() >= 0.8, f'{(~on_object).sum()} of {len(first)} kept points are off the object'

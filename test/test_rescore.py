@@ -30,8 +30,9 @@ def results(tmp_path_factory):
     out = {}
     for task in TASKS:
         d = tmp_path_factory.mktemp(task)
+        # 3-D points: the configuration that ranks these four-rollout bags (see test_bench_quick).
         rc = _run(d, BAGS / task / 'demo_00', *sorted((BAGS / task).glob('rollout_*')), '--top-k', 2,
-                  '--write-bags', '--no-plots' if task != TASKS[0] else '--keep-going')
+                  '--write-bags', '--set', 'point_dims=auto', '--no-plots' if task != TASKS[0] else '--keep-going')
         assert rc == 0
         out[task] = d
     return out

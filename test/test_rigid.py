@@ -65,7 +65,7 @@ def test_rigid_selection_finds_the_moving_object_of_a_synthetic_rgbd_demo():
 
     frames, truth = episode((30.0, 40.0), (80.0, 50.0), n=20)
     cfg = scorer_config(grid_size=20)
-    sel = select_seeds(frames, cfg, use_3d=True)
+    sel = select_seeds(frames, cfg)
     assert sel.group is not None and sel.counts['rigid_objects'] >= 1
     first = sel.seeds[sel.keep]
     x, y = first[:, 0] - truth[0, 0], first[:, 1] - truth[0, 1]

@@ -67,5 +67,7 @@ def test_play_gives_rclpy_only_the_ros_arguments():
                           '--rate', '50', '--wait-subscribers', '0', '--map', '/camera/color/image_raw:=/elsewhere',
                           '--ros-args', '-r', '__node:=player'], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
-    assert 'published 555 messages' in res.stdout
+    # Every message but the one on /tf_static, whose type (tf2_msgs) has no wheel: left out, with a word.
+    assert 'published 657 messages' in res.stdout
+    assert 'skipping /tf_static: message type tf2_msgs/msg/TFMessage is not installed' in res.stderr
     assert 'deprecated' not in res.stderr, res.stderr

@@ -30,6 +30,15 @@ def message_class(msgtype: str) -> Any:
         raise BagError(msg) from err
 
 
+def has_message_class(msgtype: str) -> bool:
+    """Whether the rclpy message class of ``msgtype`` can be imported."""
+    try:
+        message_class(msgtype)
+    except BagError:
+        return False
+    return True
+
+
 @cli_errors('p2r-play')
 def main(argv: list[str] | None = None) -> int:
     parser = ArgumentParser(prog='p2r-play', description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -39,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--map', action='append', default=[], metavar='FROM:=TO',
                         help='publish topic FROM under the name TO (repeatable)')
     parser.add_argument('--wait-subscribers', type=float, default=5.0, metavar='S',
-                        help='wait up to S seconds for a subscriber on every image topic before playing')
+                        help='wait up to S seconds for a subscriber on every sensor_msgs topic outside /sim/ before playing')
     parser.add_argument('--hold-first', type=float, default=0.0, metavar='S',
                         help='after the first frame (all messages of its stamp), pause S seconds')
     parser.add_argument('--start-delay', type=float, default=0.0, metavar='S',
@@ -60,6 +69,11 @@ def main(argv: list[str] | None = None) -> int:
 
     with open_bag(path) as reader:
         conns = [c for c in reader.connections if not args.topics or c.topic in args.topics]
+        if not args.topics:
+            # Playing everything: a topic whose message type this install lacks is left out, with a word.
+            for c in [c for c in conns if not has_message_class(c.msgtype)]:
+                print(f'p2r-play: skipping {c.topic}: message type {c.msgtype} is not installed', file=sys.stderr)
+                conns.remove(c)
         if not conns:
             raise BagError(f'bag {path} has none of the topics {args.topics}; it has '
                            f'{", ".join(sorted({c.topic for c in reader.connections}))}')
@@ -81,7 +95,9 @@ def _play(reader: Any, conns: list[Any], args: argparse.Namespace, mapping: dict
         qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
         pubs = {c.id: node.create_publisher(message_class(c.msgtype), mapping.get(c.topic, c.topic), qos)
                 for c in conns}
-        image_pubs = [pubs[c.id] for c in conns if c.msgtype.startswith('sensor_msgs/msg/')]
+        # The simulator's ground truth (/sim/...) has no subscriber in a robot's graph: don't wait for one.
+        image_pubs = [pubs[c.id] for c in conns if c.msgtype.startswith('sensor_msgs/msg/')
+                      and not c.topic.startswith('/sim/')]
         deadline = time.monotonic() + args.wait_subscribers
         while time.monotonic() < deadline and not all(p.get_subscription_count() > 0 for p in image_pubs):
             rclpy.spin_once(node, timeout_sec=0.05)

@@ -8,7 +8,6 @@ a node starts without re-tracking.
 from __future__ import annotations
 
 import json
-import os
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -367,7 +366,7 @@ def _rigid_selection(frames: Sequence[Frame], config: Any) -> SeedSelection:
     """
     seeds, tracks, visible, objects, counts = _find_objects(frames, config)
     keep = objects.group >= 0
-    if keep.any() and os.environ.get('P2R_BACKCHECK', '1') == '1':
+    if keep.any():
         back_seeds, _, _, back, _ = _find_objects(frames[::-1], config)
         h, w = frames[0].size
         found = np.zeros((h, w), np.uint8)
