@@ -18,8 +18,9 @@ from p2r_ros.io.video import write_video
 
 @pytest.fixture(scope='module')
 def demo():
+    """An RGB-D demo prepared with its 3-D tracks (so that both 2-D and 3-D episodes can be scored)."""
     frames, _ = episode((30.0, 40.0), (80.0, 50.0), n=16)
-    return prepare_demo(frames, scorer_config())
+    return prepare_demo(frames, scorer_config(point_dims='auto'))
 
 
 def test_empty_and_single_frame_videos(tmp_path):
@@ -72,13 +73,13 @@ def test_all_nan_depth(demo):
     f = render((20, 45), None)
     f.depth[:] = np.nan
     with pytest.raises(InputError, match='no valid value'):
-        EpisodeScorer(demo, scorer_config()).start(f)
-    assert EpisodeScorer(demo, scorer_config(point_dims='2d')).start(f).dims == 2  # 2-D does not read depth
+        EpisodeScorer(demo, scorer_config(point_dims='auto')).start(f)
+    assert EpisodeScorer(demo, scorer_config()).start(f).dims == 2  # 2-D (the default) does not read depth
     frames, _ = episode((30.0, 40.0), (80.0, 50.0), n=6)
     for fr in frames:
         fr.depth[:] = np.nan
     with pytest.raises(DemoError, match='no valid value'):
-        prepare_demo(frames, scorer_config())
+        prepare_demo(frames, scorer_config(point_dims='auto'))
 
 
 def test_wrong_image_type(demo):

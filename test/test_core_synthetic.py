@@ -45,7 +45,7 @@ def test_tracked_points_stay_within_one_pixel(demo_frames):
 
 def test_demo_keeps_object_points_and_drops_agent_and_stationary(demo_frames):
     frames, truth = demo_frames
-    demo = prepare_demo(frames, scorer_config(grid_size=GRID))
+    demo = prepare_demo(frames, scorer_config(grid_size=GRID, point_dims='auto'))
     counts = demo.metadata['counts']
     # The rigid selection counts the background it left as static, the motion selection as stationary.
     assert counts['dropped_agent'] > 0 and counts.get('rigid_static', counts.get('dropped_stationary', 0)) > 0

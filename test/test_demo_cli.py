@@ -19,7 +19,7 @@ from p2r_ros.io.video import write_video
 def test_prepare_from_bag(tmp_path, capsys):
     bag = BAGS / 'door-open-v3' / 'demo_00'
     out = tmp_path / 'door.npz'
-    assert demo_main(['prepare', str(bag), '-o', str(out)]) == 0
+    assert demo_main(['prepare', str(bag), '-o', str(out), '--set', 'point_dims=auto']) == 0
     report = json.loads(capsys.readouterr().out.splitlines()[0])
     assert report['points'] > 0 and report['dims'] == 3
     demo = load_demo_npz(out)
@@ -29,8 +29,9 @@ def test_prepare_from_bag(tmp_path, capsys):
     assert preview.stat().st_size > 1000
     # The prepared demo scores exactly like preparing it on the fly.
     frames = read_frames(BAGS / 'door-open-v3' / 'rollout_000')
-    a = EpisodeScorer(demo, scorer_config()).score(frames)
-    b = EpisodeScorer(load_demo(bag, scorer_config()), scorer_config()).score(frames)
+    cfg = scorer_config(point_dims='auto')
+    a = EpisodeScorer(demo, cfg).score(frames)
+    b = EpisodeScorer(load_demo(bag, cfg), cfg).score(frames)
     assert np.array_equal(a.rewards, b.rewards)
 
 

@@ -48,7 +48,7 @@ class Sink:
 @pytest.fixture(scope='module')
 def demo_npz(tmp_path_factory):
     path = tmp_path_factory.mktemp('live') / 'demo.npz'
-    return save_demo(load_demo(BAGS / 'drawer-open-v3' / 'demo_00', scorer_config()), path)
+    return save_demo(load_demo(BAGS / 'drawer-open-v3' / 'demo_00', scorer_config(point_dims='auto')), path)
 
 
 @pytest.fixture(scope='module')
@@ -57,9 +57,12 @@ def rollout():
 
 
 class Rig:
+    """A pipeline fed an RGB-D camera and scoring in 3-D (``point_dims: auto``): the depth path is what
+    most of these tests exercise (the default, 2-D, pairs colour with nothing)."""
+
     def __init__(self, demo_npz, **values):
         self.clock, self.sink = Clock(), Sink()
-        self.p = LivePipeline({'demo_path': str(demo_npz), **values}, sink=self.sink,
+        self.p = LivePipeline({'demo_path': str(demo_npz), 'point_dims': 'auto', **values}, sink=self.sink,
                               clock=self.clock, threaded=False)
         assert self.p.wait_for_demo(), self.p.demo_error
 
@@ -90,7 +93,7 @@ def test_rewards_equal_the_offline_scorer(rig, rollout):
         rig.p.process_queued()
     answer = rig.p.end_episode()
     assert answer.success and answer.message.endswith(f'over {len(rollout)} frames'), answer.message
-    offline = EpisodeScorer(load_demo_npz(rig.p.values['demo_path']), scorer_config()).score(rollout)
+    offline = EpisodeScorer(load_demo_npz(rig.p.values['demo_path']), scorer_config(point_dims='auto')).score(rollout)
     assert [s.reward for s in rig.sink.rewards] == list(offline.rewards)
     assert rig.sink.returns == [offline.episode_return]
 
@@ -295,9 +298,10 @@ def test_a_demo_that_fails_to_load_leaves_the_working_one(rig, rollout, tmp_path
 
 
 def test_companions_follow_what_uses_them(demo_npz):
-    for values, expected in (({}, ('depth',)), ({'agent_occlusion': True}, ('depth', 'mask')),
-                             ({'point_dims': '2d'}, ()), ({'use_depth': False}, ()),
-                             ({'agent_occlusion': True, 'tracker': 'cotracker'}, ('depth',))):
+    auto = {'point_dims': 'auto'}
+    for values, expected in (({}, ()), (auto, ('depth',)), ({**auto, 'agent_occlusion': True}, ('depth', 'mask')),
+                             ({'agent_occlusion': True}, ('mask',)), ({**auto, 'use_depth': False}, ()),
+                             ({**auto, 'agent_occlusion': True, 'tracker': 'cotracker'}, ('depth',))):
         p = LivePipeline({'demo_path': str(demo_npz), **values}, sink=Sink(), threaded=False)
         assert p.companions == expected, values
         p.close()

@@ -40,7 +40,7 @@ LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability
 @pytest.fixture(scope='module')
 def demo_npz(tmp_path_factory):
     path = tmp_path_factory.mktemp('demo') / 'demo.npz'
-    save_demo(load_demo(BAGS / 'drawer-open-v3' / 'demo_00', scorer_config()), path)
+    save_demo(load_demo(BAGS / 'drawer-open-v3' / 'demo_00', scorer_config(point_dims='auto')), path)
     return path
 
 
@@ -123,7 +123,8 @@ class Harness:
 
 @pytest.fixture
 def harness(demo_npz):
-    h = Harness(demo_npz)
+    """The node scoring an RGB-D camera in 3-D (``point_dims: auto``): the depth path most tests exercise."""
+    h = Harness(demo_npz, point_dims='auto')
     yield h
     h.close()
 
@@ -231,8 +232,24 @@ def test_2d_needs_neither_depth_nor_camera_info(demo_npz, rollout):
         h.close()
 
 
+def test_defaults_score_the_colour_stream_alone(demo_npz, rollout):
+    """Defaults (2-D points): neither depth nor agent_mask is subscribed, and an RGB-D camera's episodes start."""
+    h = Harness(demo_npz)
+    try:
+        h.spin_for(0.2)
+        assert h.peer.count_subscribers(CAMERA['agent_mask']) == 0
+        assert h.peer.count_subscribers(CAMERA['depth/image_raw']) == 0
+        h.send(rollout[0])
+        h.wait_paired(1)
+        r = h.call(h.start)
+        assert r.success and '2-D' in r.message, r.message
+        assert h.call(h.end).success
+    finally:
+        h.close()
+
+
 def test_an_rgbd_camera_without_a_mask_topic(harness, rollout):
-    """Defaults, a plain RGB-D camera: agent_mask is not subscribed, and episodes start."""
+    """A plain RGB-D camera scored in 3-D: agent_mask is not subscribed, and episodes start."""
     h = harness
     h.spin_for(0.2)
     assert h.peer.count_subscribers(CAMERA['agent_mask']) == 0

@@ -122,9 +122,9 @@ def test_config_file_is_the_nodes_yaml(tmp_path):
     cfg = Path(__file__).resolve().parents[1] / 'config' / 'p2r_reward.yaml'
     task = BAGS / TASKS[0]
     assert _run(tmp_path / 'a', task / 'demo_00', task / 'rollout_000', '--no-plots', '--config', cfg) == 0
-    assert _run(tmp_path / 'b', task / 'demo_00', task / 'rollout_000', '--no-plots', '--set', 'point_dims=2d') == 0
+    assert _run(tmp_path / 'b', task / 'demo_00', task / 'rollout_000', '--no-plots', '--set', 'point_dims=auto') == 0
     a, b = _read(tmp_path / 'a' / 'summary.csv'), _read(tmp_path / 'b' / 'summary.csv')
-    assert float(a[0]['return']) != float(b[0]['return'])  # 3-D metres vs 2-D pixels
+    assert float(a[0]['return']) != float(b[0]['return'])  # 2-D pixels (the YAML's default) vs 3-D metres
 
 
 @pytest.mark.slow

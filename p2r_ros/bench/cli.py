@@ -90,6 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     rp.add_argument('json', nargs='+', help='files written by `p2r-bench quality --json`')
     rp.add_argument('--out', default='docs/benchmarks.md')
     rp.add_argument('--command', default='', help='the commands to print in the report')
+    rp.add_argument('--points', nargs='*', default=[], help='files written by `p2r-bench points --json`')
     th = sub.add_parser('throughput', help='offline rescoring fps vs the decode-only floor')
     th.add_argument('--data', default='.cache/bench/tierA')
     th.add_argument('--max-bags', type=int, default=24)
@@ -177,7 +178,11 @@ def main(argv: list[str] | None = None) -> int:
         for path in args.json:
             tiers.update(json.loads(Path(path).read_text()))
         tiers = {k: tiers[k] for k in sorted(tiers)}
-        print(f'report: {write_report(tiers, Path(args.out), args.command)}')
+        points = {}
+        for path in args.points:
+            points.update(json.loads(Path(path).read_text()))
+        points = {k: points[k] for k in sorted(points)}
+        print(f'report: {write_report(tiers, Path(args.out), args.command, points)}')
         return 0
     if args.cmd == 'node-path':
         from p2r_ros.bench.latency import node_path

@@ -13,7 +13,8 @@ from p2r_ros.bench.quality import METHODS, gap_curves, summarize
 PAPER_TABLE1 = {  # Average precision, Meta-World with a robot demo (paper Table 1)
     'P2R': 0.78, 'HuDOR': 0.79, 'ROT': 0.67, 'R3M': 0.48, 'VIP': 0.72, 'GVL': 0.36,
 }
-TIER_NAMES = {'A': 'tier A (same camera)', 'B': 'tier B (viewpoint gap)', 'C': 'tier C (appearance gap)'}
+TIER_NAMES = {'A': 'tier A (same camera)', 'B': 'tier B (viewpoint gap)', 'C': 'tier C (appearance gap)',
+              'D': 'tier D (camera aimed at the task object, 256 px)'}
 
 
 def _f(x: float) -> str:
@@ -68,7 +69,10 @@ def gap_plot(tiers: dict[str, dict[str, Any]], path: Path, methods: tuple[str, .
     return path
 
 
-def write_report(tiers: dict[str, dict[str, Any]], out: Path, command: str) -> Path:
+def write_report(tiers: dict[str, dict[str, Any]], out: Path, command: str,
+                 points: dict[str, dict[str, Any]] | None = None) -> Path:
+    """docs/benchmarks.md from ``p2r-bench quality --json`` results (``tiers``) and, where given,
+    ``p2r-bench points --json`` results (``points``, keyed by tier)."""
     img = gap_plot(tiers, out.parent / 'img' / 'reward_gap.png',
                    ('p2r', 'p2r_3d', 'p2r_3d_motion', 'hudor_plus', 'pixel_mse', 'oracle', 'env'))
     lines = ['# Reward-quality benchmark (Meta-World 3)', '',
@@ -94,6 +98,21 @@ def write_report(tiers: dict[str, dict[str, Any]], out: Path, command: str) -> P
         if errors:
             lines += ['', f'{len(errors)} scoring errors (first 5):', ''] + [f'- `{e}`' for e in errors[:5]]
         lines.append('')
+    if points:
+        from p2r_ros.bench.points import format_table, summarize as summarize_points
+
+        lines += ['## Points against the ground truth (`p2r-bench points`)', '',
+                  'Per task, the mean over its demos (and over the rollouts scored against each): precision '
+                  '(the share of kept demo points on a body the demo moves; the worst demo in brackets), '
+                  'coverage (the share of moved bodies with at least 3 kept points), kept points, the '
+                  'oracle\'s points (the grid\'s seeds on moved bodies), matches within 3 px of their true '
+                  'counterpart in the rollout\'s first frame; then TAP-Vid\'s delta_avg, occlusion accuracy '
+                  'and Average Jaccard (at 256x256, queried on the first frame) and the goal error (median '
+                  'distance in the demo\'s last frame, px at 256x256) of the demo\'s tracks, and the same '
+                  'for the scorer\'s tracks in the rollouts. A demo that keeps no point counts as precision '
+                  'and coverage 0.', '']
+        for key, res in points.items():
+            lines += [format_table(summarize_points(res), TIER_NAMES.get(key, key)), '']
     lines += ['## Success-minus-failure reward gap', '',
               'Mean reward of successful rollouts minus that of failed ones over normalized time, in units of '
               'each method\'s reward standard deviation (like the paper\'s Figure 3):', '',
