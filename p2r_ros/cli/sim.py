@@ -2,6 +2,7 @@
 
     p2r-sim record --task drawer-open-v3 --mode expert --out ep_bag
     p2r-sim dataset --tasks drawer-open-v3 door-open-v3 --episodes 50 --out .cache/dataset
+    p2r-sim multiview --episodes 3 --out .cache/train/mv   # several cameras at once: p2r-train descriptors
 """
 
 from __future__ import annotations
@@ -62,8 +63,42 @@ def main(argv: list[str] | None = None) -> int:
     ds.add_argument('--appearance-gap', action='store_true',
                     help='rollouts with changed lighting, object colours and table tint')
     _common(ds)
+    from p2r_ros.sim.multiview import FIXED_CAMERAS, TRAIN_TASKS
+
+    mv = sub.add_parser('multiview', help='record scenes filmed by several calibrated RGB-D cameras at once '
+                        '(training data of the descriptors matcher)')
+    mv.add_argument('--tasks', nargs='+', default=list(TRAIN_TASKS),
+                    help='Meta-World tasks (default: eleven that are not the benchmark\'s six)')
+    mv.add_argument('--episodes', type=int, default=3, help='episodes per task (default 3)')
+    mv.add_argument('--cameras', nargs='+', default=list(FIXED_CAMERAS), help='fixed MuJoCo cameras to film with')
+    mv.add_argument('--jitter-m', type=float, default=0.08, help='each camera moved by up to this, per episode (m)')
+    mv.add_argument('--jitter-deg', type=float, default=8.0, help='and turned by up to this (degrees)')
+    mv.add_argument('--size', type=int, default=128, help='image width and height, px (default 128)')
+    mv.add_argument('--stride', type=int, default=8, help='film every STRIDE-th sim step (default 8)')
+    mv.add_argument('--max-steps', type=int, default=150)
+    mv.add_argument('--noise', type=float, default=0.3, help='std of the expert\'s action noise (default 0.3)')
+    mv.add_argument('--seed', type=int, default=0)
+    mv.add_argument('--workers', type=int, default=2)
+    mv.add_argument('--out', required=True)
     args = parser.parse_args(argv)
     from p2r_ros.sim.recorder import EpisodeSpec, record_episode
+
+    if args.cmd == 'multiview':
+        from p2r_ros.sim.multiview import build_multiview, plan_multiview
+
+        _check_tasks(args.tasks)
+        if len(args.cameras) < 2:
+            raise P2RError('--cameras needs at least two cameras')
+        specs = plan_multiview(args.tasks, args.episodes, args.out, seed=args.seed, cameras=tuple(args.cameras),
+                               jitter_m=args.jitter_m, jitter_deg=args.jitter_deg, size=args.size,
+                               stride=args.stride, max_steps=args.max_steps, noise=args.noise)
+        results = build_multiview(specs, workers=args.workers)
+        errors = [r for r in results if 'error' in r]
+        for r in errors:
+            print(f'p2r-sim: {r["out"]}: {r["error"]}', file=sys.stderr)
+        print(f'p2r-sim: {len(results) - len(errors)} multi-view episodes recorded, {len(specs) - len(results)} '
+              f'already there, {len(errors)} failed')
+        return 1 if errors else 0
 
     _check_tasks([args.task] if args.cmd == 'record' else args.tasks)
     if args.cmd == 'record':

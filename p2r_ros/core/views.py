@@ -187,3 +187,35 @@ def demo_in_view(demo: DemoTracks, rollout_pose: np.ndarray, K: np.ndarray, size
                    visible=demo.visible[:, keep], groups=None if demo.groups is None else demo.groups[keep],
                    first_rgb=rgb, first_agent_mask=None if mask is None else mask.astype(bool),
                    first_depth=None, K=K, camera_pose=np.asarray(rollout_pose, np.float64), metadata=metadata)
+
+
+def correspondence(depth_a: np.ndarray, K_a: np.ndarray, pose_a: np.ndarray, depth_b: np.ndarray,
+                   K_b: np.ndarray, pose_b: np.ndarray, *, tolerance_m: float = 0.01,
+                   min_depth: float = 0.05, max_depth: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
+    """True pixel correspondences between two calibrated RGB-D views of one instant.
+
+    Each pixel of view a with depth is lifted to the world (``pose_a``: camera a's optical frame in the world)
+    and projected into view b; it has a counterpart there when it lands inside the image, in front of the camera,
+    and view b's depth at that pixel agrees within ``tolerance_m`` (otherwise something else hides it from b).
+    Returns ``(H, W, 2) float32`` the ``(u, v)`` in b of every pixel of a (NaN where none) and its ``(H, W) bool``
+    validity."""
+    h, w = depth_a.shape
+    hb, wb = depth_b.shape
+    vv, uu = np.mgrid[0:h, 0:w]
+    z = np.asarray(depth_a, np.float64).ravel()
+    ok = np.isfinite(z) & (z >= min_depth) & (z <= max_depth)
+    pts = np.stack([uu.ravel()[ok], vv.ravel()[ok]], axis=1).astype(np.float64)
+    b_T_a = np.linalg.inv(check_pose(pose_b, 'camera b\'s pose')) @ check_pose(pose_a, 'camera a\'s pose')
+    X = unproject(pts, z[ok], np.asarray(K_a, np.float64)) @ b_T_a[:3, :3].T + b_T_a[:3, 3]
+    uv = project_points(X, np.asarray(K_b, np.float64))
+    out = np.full((h * w, 2), np.nan, np.float32)
+    valid = np.zeros(h * w, bool)
+    ui, vi = np.round(uv[:, 0]), np.round(uv[:, 1])
+    inside = np.isfinite(ui) & (ui >= 0) & (ui < wb) & (vi >= 0) & (vi < hb) & (X[:, 2] > 0)
+    zb = np.full(len(X), np.nan)
+    zb[inside] = np.asarray(depth_b, np.float64)[vi[inside].astype(int), ui[inside].astype(int)]
+    seen = inside & np.isfinite(zb) & (np.abs(zb - X[:, 2]) < tolerance_m)
+    idx = np.flatnonzero(ok)[seen]
+    out[idx] = uv[seen]
+    valid[idx] = True
+    return out.reshape(h, w, 2), valid.reshape(h, w)

@@ -213,14 +213,17 @@ class _VideoOut:
 class Camera:
     """Renders RGB, metric depth and the agent mask of one MuJoCo camera, upright."""
 
-    def __init__(self, model: Any, name: str, width: int, height: int) -> None:
+    def __init__(self, model: Any, name: str, width: int, height: int, *, renderer: Any = None) -> None:
+        """``renderer``: a ``mujoco.Renderer`` of this size to share (several cameras of one scene, one renderer
+        per process under OSMesa); by default the camera makes its own, closed with it."""
         import mujoco
 
         self.mujoco = mujoco
         self.model = model
         self.name = name
         self.cam_id = model.camera(name).id
-        self.renderer = mujoco.Renderer(model, height, width)
+        self._owns_renderer = renderer is None
+        self.renderer = renderer if renderer is not None else mujoco.Renderer(model, height, width)
         for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
                      mujoco.mjtRndFlag.mjRND_SKYBOX):
             self.renderer.scene.flags[flag] = 0
@@ -285,7 +288,8 @@ class Camera:
         return np.stack([x, y, z], axis=1)
 
     def close(self) -> None:
-        self.renderer.close()
+        if self._owns_renderer:
+            self.renderer.close()
 
 
 def record_episode(spec: EpisodeSpec | dict[str, Any]) -> dict[str, Any]:
