@@ -18,6 +18,7 @@ setup(
         'ray': ['ray'],
         'learned': ['torch==2.13.0', 'transformers==5.27.1'],
     },
+    package_data={'p2r_ros': ['weights/*.pt']},
     zip_safe=True,
     maintainer='p2r_ros maintainers',
     maintainer_email='p2r_ros@example.com',
@@ -32,6 +33,7 @@ setup(
             'p2r-play = p2r_ros.cli.play:main',
             'p2r-sim = p2r_ros.cli.sim:main',
             'p2r-bench = p2r_ros.bench.cli:main',
+            'p2r-train = p2r_ros.cli.train:main',
         ],
     },
 )

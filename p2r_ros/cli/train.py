@@ -1,0 +1,70 @@
+"""``p2r-train``: train the learned backends that can be trained on this machine.
+
+    p2r-sim multiview --out .cache/train/mv                 # multi-view RGB-D bags (11 non-benchmark tasks)
+    p2r-train descriptors --data .cache/train/mv --out p2r_ros/weights/descriptors.pt
+
+``descriptors`` trains the ``descriptors`` matcher's network (Dense Object Nets) on bags in which two or more
+calibrated RGB-D cameras film one scene at the same instants: ``<ns>/color/image_raw``, ``<ns>/depth/image_raw``,
+``<ns>/color/camera_info`` per camera and the cameras' poses in ``/tf_static``. A folder given as ``--data`` is
+searched for bags (folders with a ``metadata.yaml``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from p2r_ros.cli.common import ArgumentParser, cli_errors
+from p2r_ros.errors import InputError
+
+
+def find_bags(paths: list[str]) -> list[Path]:
+    """The bags at or under ``paths``, sorted; :class:`InputError` when there are none."""
+    bags: list[Path] = []
+    for p in map(Path, paths):
+        if (p / 'metadata.yaml').is_file():
+            bags.append(p)
+        elif p.is_dir():
+            bags += sorted(m.parent for m in p.rglob('metadata.yaml'))
+        else:
+            raise InputError(f'{p} is neither a bag nor a folder of bags')
+    if not bags:
+        raise InputError(f'no bag (a folder with metadata.yaml) under {", ".join(paths)}; record some with '
+                         'p2r-sim multiview')
+    return bags
+
+
+@cli_errors('p2r-train')
+def main(argv: list[str] | None = None) -> int:
+    parser = ArgumentParser(prog='p2r-train', description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest='cmd', required=True)
+    d = sub.add_parser('descriptors', help='train the descriptors matcher on multi-view RGB-D bags')
+    d.add_argument('--data', nargs='+', required=True, help='multi-view bags, or folders of them')
+    d.add_argument('--out', required=True, help='weights file to write (a JSON report is written beside it)')
+    d.add_argument('--iters', type=int, default=4000, help='training iterations (default 4000, as the shipped weights)')
+    d.add_argument('--batch', type=int, default=4, help='view pairs per iteration (default 4)')
+    d.add_argument('--lr', type=float, default=1e-3, help='Adam learning rate, cosine-decayed (default 1e-3)')
+    d.add_argument('--dim', type=int, default=16, help='descriptor dimension (default 16)')
+    d.add_argument('--seed', type=int, default=0)
+    d.add_argument('--threads', type=int, default=0, help='torch CPU threads (default: torch\'s own choice)')
+    d.add_argument('--input-px', type=int, default=128, help='the images\' longer side, px (default 128)')
+    d.add_argument('--color-suffix', default='/color/image_raw')
+    d.add_argument('--depth-suffix', default='/depth/image_raw')
+    d.add_argument('--info-suffix', default='/color/camera_info')
+    args = parser.parse_args(argv)
+    from p2r_ros.train.descriptors import train_from_bags
+
+    if args.iters < 1 or args.batch < 1:
+        raise InputError('--iters and --batch must be at least 1')
+    bags = find_bags(args.data)
+    report = train_from_bags(bags, args.out, input_px=args.input_px, iters=args.iters, batch=args.batch, lr=args.lr,
+                             dim=args.dim, seed=args.seed, threads=args.threads or None,
+                             topics={'color': args.color_suffix, 'depth': args.depth_suffix, 'info': args.info_suffix})
+    print(f'p2r-train: wrote {args.out} ({report["iters"]} iterations in {report["seconds"]} s; loss '
+          f'{report["loss_first_100"]} -> {report["loss_last_100"]})')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
