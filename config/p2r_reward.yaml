@@ -44,6 +44,9 @@
     device: "auto"
     dinov2_arch: "vits14"
     dinov2_checkpoint: ""
+    descriptors_weights: ""
+    descriptor_input_px: 0
+    descriptor_consensus: true
     cotracker_repo: ""
     cotracker_checkpoint: ""
     # --- node only

@@ -184,6 +184,13 @@ SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
               choices=tuple(DINOV2_ARCHS)),
     ParamSpec('dinov2_checkpoint', '', 'Path to an official DINOv2 checkpoint (dinov2_vits14_pretrain.pth); '
               'empty looks in the torch hub cache.'),
+    ParamSpec('descriptors_weights', '', 'Weights of the descriptors matcher (written by p2r-train descriptors); empty '
+              'uses the ones shipped in the package (p2r_ros/weights/descriptors.pt).'),
+    ParamSpec('descriptor_input_px', 0, 'The descriptors matcher resizes first frames to this longer side before its '
+              'network; 0 takes the training size stored with the weights.', low=0, high=2048, unit='px'),
+    ParamSpec('descriptor_consensus', True, 'The descriptors matcher moves each point with a similarity fitted to the '
+              'matches of the pixels around it (off: each point\'s own nearest descriptor; measured on tier B, '
+              'docs/benchmark_findings.md).'),
     ParamSpec('cotracker_repo', '', 'Local clone of facebookresearch/co-tracker used through torch.hub.'),
     ParamSpec('cotracker_checkpoint', '', 'Path to the CoTracker3 online checkpoint (scaled_online.pth).'),
 )

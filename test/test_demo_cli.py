@@ -51,3 +51,10 @@ def test_prepare_reports_bad_input_in_one_line(tmp_path, capsys):
     assert demo_main(['prepare', str(tmp_path / 'missing'), '-o', str(tmp_path / 'x.npz')]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and 'does not exist' in err[0]
+
+
+def test_set_reads_yaml_scalars_but_off_and_on_stay_words():
+    from p2r_ros.cli.common import parse_overrides
+
+    values = parse_overrides(['view_warp=off', 'rigid_filter=false', 'grid_size=20', 'matcher=sift', 'x=On'])
+    assert values == {'view_warp': 'off', 'rigid_filter': False, 'grid_size': 20, 'matcher': 'sift', 'x': 'On'}

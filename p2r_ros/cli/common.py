@@ -47,9 +47,13 @@ def add_config_flags(p: argparse.ArgumentParser) -> None:
 
 
 def _parse_value(text: str) -> Any:
+    """A YAML scalar, except that only true and false are booleans (``view_warp=off`` is the string off)."""
     import yaml
 
-    return yaml.safe_load(text)
+    value = yaml.safe_load(text)
+    if isinstance(value, bool) and text.strip().lower() not in ('true', 'false'):
+        return text.strip()
+    return value
 
 
 def parse_overrides(items: list[str] | None) -> dict[str, Any]:

@@ -10,8 +10,8 @@ uses to reject outliers. Offline matchers here need nothing beyond OpenCV:
 - ``sift``: SIFT keypoints with Lowe's ratio test, and each point carried by a similarity
   transform fitted (RANSAC) to the matches around it.
 
-Learned matchers (``dinov2``, ``aliked``, ``disk``) live in :mod:`p2r_ros.backends` and import
-torch only when chosen.
+Learned matchers (``descriptors``, trained here by ``p2r-train descriptors``; ``dinov2``, ``aliked``,
+``disk``) live in :mod:`p2r_ros.backends` and import torch only when chosen.
 """
 
 from __future__ import annotations
@@ -88,6 +88,39 @@ def _subpixel_peak(score: np.ndarray, y: int, x: int) -> tuple[float, float]:
         if den < 0:
             dy = float(np.clip(0.5 * (t - b) / den, -0.5, 0.5))
     return dx, dy
+
+
+class ContentCache:
+    """The last few results of a function of an image, by the image's content and a key: a demo's first frame is
+    the same for every episode scored against it. Thread-safe (the node prepares a new demo while its worker may
+    be matching); the function runs outside the lock."""
+
+    def __init__(self, size: int = 4) -> None:
+        self.size = size
+        self._items: OrderedDict[tuple, Any] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, rgb: np.ndarray, key: tuple, compute: Callable[[np.ndarray], Any]) -> Any:
+        digest = hashlib.blake2b(np.ascontiguousarray(rgb).data, digest_size=16).digest()
+        full = (rgb.shape, *key, digest)
+        with self._lock:
+            hit = self._items.get(full)
+            if hit is not None:
+                self._items.move_to_end(full)
+                return hit
+        hit = compute(rgb)
+        with self._lock:
+            self._items[full] = hit
+            while len(self._items) > self.size:
+                self._items.popitem(last=False)
+        return hit
+
+    def clear(self) -> None:
+        with self._lock:
+            self._items.clear()
+
+    def __len__(self) -> int:
+        return len(self._items)
 
 
 class TemplateNCCMatcher:
@@ -174,29 +207,14 @@ class SiftMatcher:
 
     #: Features of recent demo frames, by content: every episode scored against a demo (in the node,
     #: or in a rescoring worker) detects only the rollout's frame. Shared by all instances of a process.
-    _demo_cache: OrderedDict[tuple, tuple[np.ndarray, np.ndarray | None, float]] = OrderedDict()
-    _demo_cache_size = 4
-    _demo_cache_lock = threading.Lock()  # the node prepares a new demo while its worker may be matching
+    _demo_cache = ContentCache()
 
     def prepare_demo(self, demo_rgb: np.ndarray) -> None:
         """Detect the demo frame's features now (they are cached), not at the first episode start."""
         self._detect_demo(demo_rgb)
 
     def _detect_demo(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, float]:
-        digest = hashlib.blake2b(np.ascontiguousarray(rgb).data, digest_size=16).digest()
-        key = (rgb.shape, self.upscale_below, digest)
-        cache = SiftMatcher._demo_cache
-        with self._demo_cache_lock:
-            hit = cache.get(key)
-            if hit is not None:
-                cache.move_to_end(key)
-                return hit
-        hit = self._detect(rgb)  # outside the lock: detection takes milliseconds
-        with self._demo_cache_lock:
-            cache[key] = hit
-            while len(cache) > self._demo_cache_size:
-                cache.popitem(last=False)
-        return hit
+        return self._demo_cache.get(rgb, (self.upscale_below,), self._detect)
 
     def _detect(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, float]:
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
@@ -226,29 +244,34 @@ class SiftMatcher:
         return MatchResult(out, conf)
 
     def carry_points(self, pts: np.ndarray, src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Move each point by a similarity fitted (RANSAC) to the keypoint matches ``src -> dst`` nearest
-        to it, or by the global fit where the local one is poor. Returns points and confidences."""
-        conf = np.zeros(len(pts), np.float32)
-        global_m, ginl = cv2.estimateAffinePartial2D(src, dst, method=cv2.RANSAC, ransacReprojThreshold=3.0)
-        out = pts.copy()
-        for i, p in enumerate(pts):
-            d = np.linalg.norm(src - p, axis=1)
-            idx = np.argsort(d)[: self.neighbours]
-            m = None
-            inl_ratio = 0.0
-            if len(idx) >= 4:
-                m, inl = cv2.estimateAffinePartial2D(src[idx], dst[idx], method=cv2.RANSAC,
-                                                     ransacReprojThreshold=2.0)
-                if m is not None:
-                    inl_ratio = float(inl.mean())
-            if m is None or inl_ratio < 0.5:
-                m = global_m
-                inl_ratio = float(ginl.mean()) * 0.5 if ginl is not None else 0.0
-            if m is None:
-                continue
-            out[i] = m[:, :2] @ p + m[:, 2]
-            conf[i] = inl_ratio
-        return out.astype(np.float32), conf
+        """:func:`carry_points` with this matcher's neighbourhood size."""
+        return carry_points(pts, src, dst, neighbours=self.neighbours)
+
+
+def carry_points(pts: np.ndarray, src: np.ndarray, dst: np.ndarray, *,
+                 neighbours: int = 12) -> tuple[np.ndarray, np.ndarray]:
+    """Move each point by a similarity fitted (RANSAC) to the ``neighbours`` matches ``src -> dst`` nearest to
+    it, or by the global fit where the local one is poor. Returns points and confidences."""
+    conf = np.zeros(len(pts), np.float32)
+    global_m, ginl = cv2.estimateAffinePartial2D(src, dst, method=cv2.RANSAC, ransacReprojThreshold=3.0)
+    out = pts.copy()
+    for i, p in enumerate(pts):
+        d = np.linalg.norm(src - p, axis=1)
+        idx = np.argsort(d)[:neighbours]
+        m = None
+        inl_ratio = 0.0
+        if len(idx) >= 4:
+            m, inl = cv2.estimateAffinePartial2D(src[idx], dst[idx], method=cv2.RANSAC, ransacReprojThreshold=2.0)
+            if m is not None:
+                inl_ratio = float(inl.mean())
+        if m is None or inl_ratio < 0.5:
+            m = global_m
+            inl_ratio = float(ginl.mean()) * 0.5 if ginl is not None else 0.0
+        if m is None:
+            continue
+        out[i] = m[:, :2] @ p + m[:, 2]
+        conf[i] = inl_ratio
+    return out.astype(np.float32), conf
 
 
 def _check_inputs(demo_rgb: np.ndarray, demo_points: np.ndarray, rollout_rgb: np.ndarray) -> np.ndarray:
@@ -277,6 +300,12 @@ def _make_dinov2(config: Any) -> PointMatcher:
     return DinoV2Matcher.from_config(config)
 
 
+def _make_descriptors(config: Any) -> PointMatcher:
+    from p2r_ros.backends.descriptors import DescriptorMatcher
+
+    return DescriptorMatcher.from_config(config)
+
+
 def _make_lightglue(kind: str) -> Callable[[Any], PointMatcher]:
     def factory(config: Any) -> PointMatcher:
         from p2r_ros.backends.lightglue import LightGlueMatcher
@@ -290,6 +319,7 @@ MATCHER_FACTORIES: dict[str, Callable[[Any], PointMatcher]] = {
     'ncc': _make_ncc,
     'sift': _make_sift,
     'dinov2': _make_dinov2,
+    'descriptors': _make_descriptors,
     'aliked': _make_lightglue('aliked'),
     'disk': _make_lightglue('disk'),
 }
