@@ -74,9 +74,10 @@ def test_a_multiview_bag_holds_each_camera_with_its_pose_and_the_views_agree_on_
 def test_training_on_a_tiny_multiview_set_lowers_the_loss_and_the_weights_load_back_bit_identical(
         multiview_bag, tmp_path):
     out = tmp_path / 'desc.pt'
+    threads = torch.get_num_threads()
     rc = train_main(['descriptors', '--data', str(multiview_bag.parent), '--out', str(out), '--iters', '60',
                      '--batch', '2', '--input-px', '64', '--threads', '1'])
-    assert rc == 0 and out.is_file()
+    assert rc == 0 and out.is_file() and torch.get_num_threads() == threads  # --threads is the run's alone
     import json
 
     report = json.loads(Path(str(out) + '.json').read_text())

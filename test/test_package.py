@@ -12,7 +12,7 @@ from xml.etree import ElementTree
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-EXES = ('reward_node', 'p2r-demo', 'p2r-rescore', 'p2r-play', 'p2r-sim', 'p2r-bench')
+EXES = ('reward_node', 'p2r-demo', 'p2r-rescore', 'p2r-play', 'p2r-sim', 'p2r-bench', 'p2r-train')
 
 
 def test_package_xml_is_format_3_and_lists_dependencies():

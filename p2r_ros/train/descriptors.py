@@ -166,11 +166,24 @@ def train(scenes: list[list[View]], *, iters: int = 4000, batch: int = 4, lr: fl
           log: Callable[[str], None] | None = None, log_every: int = 100) -> tuple[Any, list[float]]:
     """Train a descriptor network; returns it (eval mode) and the loss of every iteration. Deterministic in its
     arguments for a given torch build and thread count."""
-    from p2r_ros.backends.descriptors import _torch, build_net, normalise
+    from p2r_ros.backends.descriptors import _torch
 
     torch = _torch()
+    before = torch.get_num_threads()
     if threads:
         torch.set_num_threads(int(threads))
+    try:
+        return _train(torch, scenes, iters=iters, batch=batch, lr=lr, seed=seed, dim=dim, widths=widths,
+                      margin=margin, n_match=n_match, n_non=n_non, log=log, log_every=log_every)
+    finally:
+        torch.set_num_threads(before)  # the caller's process keeps its own setting
+
+
+def _train(torch: Any, scenes: list[list[View]], *, iters: int, batch: int, lr: float, seed: int, dim: int,
+           widths: tuple[int, int, int], margin: float, n_match: int, n_non: int,
+           log: Callable[[str], None] | None, log_every: int) -> tuple[Any, list[float]]:
+    from p2r_ros.backends.descriptors import build_net, normalise
+
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     net = build_net(dim, widths)
