@@ -51,10 +51,11 @@ def test_runs_of_one_tier_merge_method_by_method():
     from p2r_ros.bench.report import merge_results
 
     def run(methods, seconds):
-        return {'A': {'dataset': 'd', 'evaluation_seconds': seconds,
+        return {'A': {'dataset': 'd', 'evaluation_seconds': seconds, 'methods': methods,
                       'tasks': [{'task': 't', 'errors': [], 'methods': {m: {'run': seconds} for m in methods}}]}}
 
-    tiers, sources = merge_results([('old.json', run(['p2r', 'oracle'], 1)), ('new.json', run(['p2r'], 2))])
-    assert tiers['A']['tasks'][0]['methods'] == {'p2r': {'run': 2}, 'oracle': {'run': 1}}
+    tiers, sources = merge_results([('old.json', run(['p2r', 'oracle'], 1)), ('new.json', run(['p2r', 'env'], 2))])
+    assert tiers['A']['tasks'][0]['methods'] == {'p2r': {'run': 2}, 'oracle': {'run': 1}, 'env': {'run': 2}}
+    assert tiers['A']['methods'] == ['p2r', 'oracle', 'env']  # the report's tables list every run's methods
     assert tiers['A']['evaluation_seconds'] == 3
-    assert sources['A'] == ['`old.json`: oracle, p2r', '`new.json`: p2r']
+    assert sources['A'] == ['`old.json`: oracle, p2r', '`new.json`: env, p2r']

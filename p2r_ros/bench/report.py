@@ -101,6 +101,7 @@ def merge_results(files: list[tuple[str, dict[str, Any]]]) -> tuple[dict[str, di
                 else:
                     tiers[key]['tasks'].append(t)
             tiers[key]['evaluation_seconds'] = tiers[key]['evaluation_seconds'] + tier['evaluation_seconds']
+            tiers[key]['methods'] = list(dict.fromkeys(list(tiers[key].get('methods', [])) + list(tier.get('methods', []))))
     return {k: tiers[k] for k in sorted(tiers)}, sources
 
 
@@ -163,8 +164,12 @@ def write_report(tiers: dict[str, dict[str, Any]], out: Path, command: str,
               + ' | '.join(_f(PAPER_TABLE1[k]) for k in ('P2R', 'HuDOR', 'ROT', 'R3M', 'VIP', 'GVL')) + ' | - | - |']
     if 'A' in tiers:
         s = summarize(tiers['A'])
-        lines.append(f'| ours, tier A (AP) | {_f(s["p2r"]["all"]["ap"])} | {_f(s["hudor_plus"]["all"]["ap"])} | - | - '
-                     f'| - | - | {_f(s["pixel_mse"]["all"]["ap"])} | {_f(s["oracle"]["all"]["ap"])} |')
+
+        def ap(method: str) -> str:  # a run need not hold every method
+            return _f(s[method]['all']['ap']) if method in s else '-'
+
+        lines.append(f'| ours, tier A (AP) | {ap("p2r")} | {ap("hudor_plus")} | - | - | - | - | {ap("pixel_mse")} '
+                     f'| {ap("oracle")} |')
     lines += ['', 'Findings, the choices they drove, and the targets: [benchmark_findings.md](benchmark_findings.md).']
     lines += ['', 'What differs in the protocol: the paper scores RL replay-buffer episodes of six Meta-World tasks '
               '(Hammer, DrawerClose, DrawerOpen, BinPicking, ButtonPress, DoorOpen) with CoTracker2 and DINOv2; '
