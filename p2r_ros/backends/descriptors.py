@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from p2r_ros.backends.dinov2 import soft_argmax
 from p2r_ros.core.match import ContentCache, MatchResult, _check_inputs, carry_points
 from p2r_ros.errors import BackendError
 
@@ -216,7 +217,8 @@ class DescriptorMatcher:
         out = np.zeros((len(pts), 2), np.float32)
         for k in range(len(pts)):
             i, j = divmod(int(best[k]), gw)
-            fi, fj = soft_argmin(d2[k].reshape(gh, gw), i, j, temperature=self.temperature)
+            # The sub-cell minimum: the soft arg-max of the negated squared distances (the dinov2 matcher's).
+            fi, fj = soft_argmax(-d2[k].reshape(gh, gw), i, j, temperature=self.temperature)
             out[k] = (np.array([fj, fi]) + 0.5) / sr - 0.5
         dist = np.sqrt(d2[np.arange(len(pts)), best])
         conf = np.clip(1.0 - dist / self.margin, 0.0, 1.0) * np.where(mutual, 1.0, 0.3)
@@ -233,16 +235,3 @@ def bilinear(fmap: np.ndarray, xy: np.ndarray) -> np.ndarray:
     ax, ay = (x - x0)[:, None], (y - y0)[:, None]
     return ((1 - ay) * ((1 - ax) * fmap[y0, x0] + ax * fmap[y0, x1])
             + ay * ((1 - ax) * fmap[y1, x0] + ax * fmap[y1, x1])).astype(np.float32)
-
-
-def soft_argmin(d2: np.ndarray, i: int, j: int, *, radius: int = 1, temperature: float = 0.05) -> tuple[float, float]:
-    """Sub-cell minimum of a squared-distance map around its arg-min ``(i, j)``: softmin-weighted mean of the
-    cell indices in a ``(2r+1)^2`` window. Returns fractional ``(i, j)``."""
-    gh, gw = d2.shape
-    i0, i1 = max(0, i - radius), min(gh, i + radius + 1)
-    j0, j1 = max(0, j - radius), min(gw, j + radius + 1)
-    win = d2[i0:i1, j0:j1].astype(np.float64)
-    wts = np.exp(-(win - win.min()) / temperature)
-    wts /= wts.sum()
-    ii, jj = np.mgrid[i0:i1, j0:j1]
-    return float((wts * ii).sum()), float((wts * jj).sum())

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from p2r_ros.sim.recorder import Camera, _make_env, _tf_message, configure_gl
+from p2r_ros.sim.recorder import Camera, _make_env, _tf_message, camera_info_msg, configure_gl
 
 #: Meta-World's cameras that stand still in the world (``behindGripper`` and ``gripperPOV`` ride the arm).
 FIXED_CAMERAS = ('corner', 'corner2', 'corner3', 'corner4', 'topview')
@@ -136,13 +136,7 @@ def record_multiview(spec: MultiViewSpec | dict[str, Any]) -> dict[str, Any]:
                     for conn, arr, enc in ((c_rgb, rgb, 'rgb8'), (c_depth, depth, '16UC1')):
                         msg = make_image_msg(ts, arr, enc, stamp, frame_id)
                         writer.write(conn, stamp, ts.serialize_cdr(msg, msg.__msgtype__))
-                    K = cam.K
-                    info = T['sensor_msgs/msg/CameraInfo'](
-                        header=make_header(ts, stamp, frame_id), height=spec.size, width=spec.size,
-                        distortion_model='plumb_bob', d=np.zeros(5), k=K.ravel(), r=np.eye(3).ravel(),
-                        p=np.hstack([K, np.zeros((3, 1))]).ravel(), binning_x=0, binning_y=0,
-                        roi=T['sensor_msgs/msg/RegionOfInterest'](x_offset=0, y_offset=0, height=0, width=0,
-                                                                  do_rectify=False))
+                    info = camera_info_msg(ts, make_header(ts, stamp, frame_id), cam.K, spec.size, spec.size)
                     writer.write(c_info, stamp, ts.serialize_cdr(info, 'sensor_msgs/msg/CameraInfo'))
 
             for step in range(spec.max_steps + 1):

@@ -366,14 +366,8 @@ def record_episode(spec: EpisodeSpec | dict[str, Any]) -> dict[str, Any]:
                     continue
                 msg = make_image_msg(ts, arr, enc, stamp, frame_id)
                 writer.write(conn, stamp, ts.serialize_cdr(msg, msg.__msgtype__))
-            K = cam.K
-            info = T['sensor_msgs/msg/CameraInfo'](
-                header=header, height=spec.height, width=spec.width, distortion_model='plumb_bob',
-                d=np.zeros(5), k=K.ravel(), r=np.eye(3).ravel(),
-                p=np.hstack([K, np.zeros((3, 1))]).ravel(), binning_x=0, binning_y=0,
-                roi=T['sensor_msgs/msg/RegionOfInterest'](x_offset=0, y_offset=0, height=0, width=0,
-                                                          do_rectify=False))
-            writer.write(c_info, stamp, ts.serialize_cdr(info, 'sensor_msgs/msg/CameraInfo'))
+            writer.write(c_info, stamp, ts.serialize_cdr(camera_info_msg(ts, header, cam.K, spec.width, spec.height),
+                                                         'sensor_msgs/msg/CameraInfo'))
             world = (np.einsum('gij,gkj->gki', data.geom_xmat[geoms].reshape(-1, 3, 3), local)
                      + data.geom_xpos[geoms][:, None, :]).reshape(-1, 3)
             pts = cam.to_camera_frame(data, world).astype('<f4')
@@ -430,6 +424,15 @@ def record_episode(spec: EpisodeSpec | dict[str, Any]) -> dict[str, Any]:
     env.close()
     summary['path'] = str(out)
     return summary
+
+
+def camera_info_msg(ts: Any, header: Any, K: np.ndarray, width: int, height: int) -> Any:
+    """A sensor_msgs/CameraInfo of an undistorted pinhole camera of intrinsics ``K``."""
+    T = ts.types
+    return T['sensor_msgs/msg/CameraInfo'](
+        header=header, height=height, width=width, distortion_model='plumb_bob', d=np.zeros(5), k=K.ravel(),
+        r=np.eye(3).ravel(), p=np.hstack([K, np.zeros((3, 1))]).ravel(), binning_x=0, binning_y=0,
+        roi=T['sensor_msgs/msg/RegionOfInterest'](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False))
 
 
 def _pose_array(ts: Any, header: Any, data: Any) -> Any:
