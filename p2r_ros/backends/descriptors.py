@@ -22,7 +22,6 @@ from typing import Any
 
 import numpy as np
 
-from p2r_ros.backends.dinov2 import soft_argmax
 from p2r_ros.core.match import ContentCache, MatchResult, _check_inputs, carry_points
 from p2r_ros.errors import BackendError
 
@@ -214,12 +213,9 @@ class DescriptorMatcher:
         back = ((r * r).sum(1)[:, None] + (fdf * fdf).sum(1)[None, :] - 2.0 * r @ fdf.T).argmin(axis=1)
         bi, bj = np.divmod(back, fd.shape[1])
         mutual = np.hypot(bj - src[:, 0], bi - src[:, 1]) <= 1.5
-        out = np.zeros((len(pts), 2), np.float32)
-        for k in range(len(pts)):
-            i, j = divmod(int(best[k]), gw)
-            # The sub-cell minimum: the soft arg-max of the negated squared distances (the dinov2 matcher's).
-            fi, fj = soft_argmax(-d2[k].reshape(gh, gw), i, j, temperature=self.temperature)
-            out[k] = (np.array([fj, fi]) + 0.5) / sr - 0.5
+        # The sub-cell minimum: the soft arg-max of the negated squared distances around the nearest cell.
+        fi, fj = soft_argmax_rows(-d2, best, gh, gw, temperature=self.temperature)
+        out = ((np.stack([fj, fi], axis=1) + 0.5) / sr - 0.5).astype(np.float32)
         dist = np.sqrt(d2[np.arange(len(pts)), best])
         conf = np.clip(1.0 - dist / self.margin, 0.0, 1.0) * np.where(mutual, 1.0, 0.3)
         return out, conf.astype(np.float32)
@@ -235,3 +231,22 @@ def bilinear(fmap: np.ndarray, xy: np.ndarray) -> np.ndarray:
     ax, ay = (x - x0)[:, None], (y - y0)[:, None]
     return ((1 - ay) * ((1 - ax) * fmap[y0, x0] + ax * fmap[y0, x1])
             + ay * ((1 - ax) * fmap[y1, x0] + ax * fmap[y1, x1])).astype(np.float32)
+
+
+def soft_argmax_rows(sim: np.ndarray, best: np.ndarray, gh: int, gw: int, *, radius: int = 1,
+                     temperature: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`p2r_ros.backends.dinov2.soft_argmax` for many maps at once: row ``k`` of ``sim (n, gh * gw)`` is
+    a flattened ``(gh, gw)`` map whose peak is cell ``best[k]``. Returns fractional ``(i, j)`` arrays ``(n,)``;
+    cells of the window outside the map weigh nothing."""
+    i, j = np.divmod(best.astype(np.int64), gw)
+    off = np.arange(-radius, radius + 1)
+    ii = (i[:, None, None] + off[None, :, None]) + np.zeros_like(off)[None, None, :]
+    jj = (j[:, None, None] + off[None, None, :]) + np.zeros_like(off)[None, :, None]
+    ii, jj = ii.reshape(len(best), -1), jj.reshape(len(best), -1)
+    inside = (ii >= 0) & (ii < gh) & (jj >= 0) & (jj < gw)
+    cells = np.clip(ii, 0, gh - 1) * gw + np.clip(jj, 0, gw - 1)
+    win = np.take_along_axis(sim, cells, axis=1).astype(np.float64)
+    win = np.where(inside, win, -np.inf)
+    wts = np.exp((win - win.max(axis=1, keepdims=True)) / temperature)
+    wts /= wts.sum(axis=1, keepdims=True)
+    return (wts * ii).sum(axis=1), (wts * jj).sum(axis=1)
