@@ -25,6 +25,8 @@
   <!-- Not in rosdep: installed with pip (see requirements.txt) -->
   <exec_depend>python3-rosbags-pip</exec_depend>
   <exec_depend>python3-mcap-pip</exec_depend>
+  <!-- torch==2.13.0, the CPU build (the descriptors matcher, the default across cameras): pip, requirements.txt;
+       without it that matcher falls back to sift with a warning -->
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-mcap-ros2-support-pip</test_depend>

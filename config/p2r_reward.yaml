@@ -9,6 +9,7 @@
     grid_size: 32
     tracker: "lk"
     matcher: "sift"
+    cross_view_matcher: "descriptors"
     view_warp: "auto"
     view_warp_min_deg: 10.0
     view_warp_min_m: 0.05

@@ -99,6 +99,11 @@ SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec('tracker', 'lk', 'Point tracker backend.', choices=TRACKERS),
     ParamSpec('matcher', 'sift', 'Demo-to-rollout correspondence backend (sift measured best across the '
               'appearance gap, docs/benchmark_findings.md).', choices=MATCHERS),
+    ParamSpec('cross_view_matcher', 'descriptors', 'The matcher where the demo\'s camera is not the rollout\'s and '
+              'the demo could not be moved into its view (no poses): the colour frame_ids differ, or the poses '
+              'farther apart than view_warp_min_deg or view_warp_min_m. descriptors measured best there (tier B '
+              'without poses, docs/benchmark_findings.md; it needs torch); same uses matcher.',
+              choices=MATCHERS + ('same',)),
     ParamSpec('view_warp', 'auto', 'Calibrated cameras: auto moves the demo into the rollout camera\'s view before '
               'matching when both camera poses are known and the cameras differ by more than view_warp_min_deg or '
               'view_warp_min_m (below that the matcher copes and follows objects the scene moved: measured on tiers '

@@ -166,6 +166,15 @@ def _stamp_of(msg: Any, topic: str) -> int:
     return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
 
 
+def _frame_id_of(msg: Any) -> str:
+    """The ``header.frame_id`` of a parsed image (``frame_id``) or of a message with a ``header``; '' for an
+    array or where there is none."""
+    if hasattr(msg, 'frame_id'):
+        return str(msg.frame_id).lstrip('/')
+    header = getattr(msg, 'header', None)
+    return str(getattr(header, 'frame_id', '') or '').lstrip('/')
+
+
 def _summary(counts: Mapping[str, int]) -> str:
     return ', '.join(f'{n} {cause.replace("_", " ")}' for cause, n in counts.items() if n)
 
@@ -617,6 +626,8 @@ class LivePipeline:
         self.sink.log('info', f'demo {path} ready: {demo.num_points} points, {demo.length} frames, '
                               f'{demo.metadata.get("dims", 2)}-D{", camera pose known" if demo.camera_pose is not None else ""}, '
                               f'in {time.monotonic() - t0:.2f} s')
+        if scorer.cross_view_note:
+            self.sink.log('warn', scorer.cross_view_note)
 
     # -- pairing ---------------------------------------------------------------------------------
     def _pairer_needs(self) -> tuple[tuple[str, ...], bool]:
@@ -668,7 +679,8 @@ class LivePipeline:
         pose = self._camera_pose
         # K lifts depth; with a camera pose it also projects the demo into this camera's view (2-D too).
         K = paired.info if depth is not None or pose is not None else None
-        return Frame(rgb=rgb, depth=depth, K=K, agent_mask=mask, stamp_ns=paired.stamp_ns, camera_pose=pose).validated()
+        return Frame(rgb=rgb, depth=depth, K=K, agent_mask=mask, stamp_ns=paired.stamp_ns, camera_pose=pose,
+                     camera_frame=_frame_id_of(paired.color)).validated()
 
     def _start_on(self, paired: PairedFrame) -> str:
         """Start the episode on ``paired`` (lock held); returns the answer, or raises P2RError."""
@@ -682,7 +694,8 @@ class LivePipeline:
         self.counters.episodes += 1
         self._hand_out(start.reward, paired, frame)
         message = (f'episode started on the frame stamped {paired.stamp_ns / 1e9:.3f} s: '
-                   f'{int(start.alignment.inliers.sum())}/{len(start.matched_points)} points matched, '
+                   f'{int(start.alignment.inliers.sum())}/{len(start.matched_points)} points matched '
+                   f'({start.matcher}), '
                    f'{start.dims}-D, {start.alignment.kind}, in {start_ms:.0f} ms')
         for w in start.warnings:
             self.sink.log('warn', w)

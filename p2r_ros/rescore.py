@@ -110,6 +110,7 @@ class EpisodeResult:
     episode_return: float = math.nan
     dims: int = 0
     points: int = 0
+    matcher: str = ''
     matched_points: np.ndarray | None = None
     inliers: np.ndarray | None = None
     first_rgb: np.ndarray | None = None
@@ -195,6 +196,7 @@ def score_episode(job: RescoreJob) -> EpisodeResult:
         if job.hash_source:
             out.source_sha256 = source_hash(job.path)
         scorer = EpisodeScorer(_load_demo(job.demo), job.config)
+        start_warnings: tuple[str, ...] = ()
         with BagFrameReader(job.path, job.topics, tolerance_s=job.tolerance_s, scalar_topics=SIM_TOPICS) as reader:
             try:
                 for frame in _in_chunks(reader.frames(), READ_CHUNK_FRAMES):
@@ -203,12 +205,13 @@ def score_episode(job: RescoreJob) -> EpisodeResult:
                         start = scorer.start(frame)
                         r = start.reward
                         out.matched_points, out.inliers = start.matched_points, start.alignment.inliers
+                        out.matcher, start_warnings = start.matcher, start.warnings
                     else:
                         r = scorer.step(frame)
                     out.rewards.append(r)
                     out.stamps.append(frame.stamp_ns)
             finally:
-                out.problems = reader.problems
+                out.problems = reader.problems + [f'bag {job.path}: {w}' for w in start_warnings]
                 out.truncated = reader.truncated
         if out.first_rgb is None:
             raise P2RError(f'bag {job.path} has no frames on {job.topics.color}')
@@ -435,7 +438,7 @@ def write_record(out: Path, res: EpisodeResult, key: str, *, sidecar: bool) -> N
     rec = {'format': RECORD_FORMAT, 'key': key, 'episode': res.episode, 'path': res.path,
            'resolved': str(Path(res.path).resolve()), 'sha256': res.source_sha256, 'frames': res.frames,
            'rewards': [float(r) for r in res.rewards], 'stamps': [int(t) for t in res.stamps],
-           'episode_return': float(res.episode_return), 'dims': res.dims, 'points': res.points,
+           'episode_return': float(res.episode_return), 'dims': res.dims, 'points': res.points, 'matcher': res.matcher,
            'matched_points': np.asarray(res.matched_points, float).tolist(),
            'inliers': np.asarray(res.inliers, bool).tolist(), 'sim_return': res.sim_return,
            'sim_success': res.sim_success, 'reward_bag': res.reward_bag, 'sidecar': sidecar,
@@ -470,7 +473,7 @@ def reusable(out: Path, job: RescoreJob, key: str, *, plots: bool) -> EpisodeRes
     return EpisodeResult(
         episode=job.episode, path=job.path, problems=list(rec['problems']), frames=rec['frames'],
         rewards=list(rec['rewards']), stamps=list(rec['stamps']), episode_return=rec['episode_return'],
-        dims=rec['dims'], points=rec['points'], matched_points=np.asarray(rec['matched_points'], np.float32),
+        dims=rec['dims'], points=rec['points'], matcher=rec.get('matcher', ''), matched_points=np.asarray(rec['matched_points'], np.float32),
         inliers=np.asarray(rec['inliers'], bool), sim_return=rec['sim_return'], sim_success=rec['sim_success'],
         reward_bag=rec['reward_bag'] if job.write_bags else None, source_sha256=rec['sha256'],
         truncated=rec['truncated'], resumed=True)

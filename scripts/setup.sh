@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Set up p2r_ros on a fresh Debian machine: system libraries for headless MuJoCo, a Python 3.11
 # venv in .venv with the pinned stack, and the package itself (editable).
-#   bash scripts/setup.sh            # runtime
-#   bash scripts/setup.sh --test     # + test tools (pytest, mcap readers, Ray, colcon, torch CPU, timm)
+#   bash scripts/setup.sh            # runtime (with torch CPU, for the descriptors matcher)
+#   bash scripts/setup.sh --test     # + test tools (pytest, mcap readers, Ray, colcon, transformers)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 want_test=0

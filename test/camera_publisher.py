@@ -27,7 +27,7 @@ def main() -> None:
     rclpy.init()
     node = rclpy.create_node('fault_test_camera')
     pub = node.create_publisher(Image, args.topic, 10)
-    msgs = [image(f.rgb, 'rgb8', 0) for f in frames]
+    msgs = [image(f.rgb, 'rgb8', 0, f.camera_frame) for f in frames]
     t0, i = time.monotonic(), 0
     while True:
         msg = msgs[i % len(msgs)]

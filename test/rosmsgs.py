@@ -8,12 +8,12 @@ from sensor_msgs.msg import CameraInfo, Image
 from p2r_ros.io.images import image_fields
 
 
-def image(arr: np.ndarray, encoding: str, stamp_ns: int) -> Image:
+def image(arr: np.ndarray, encoding: str, stamp_ns: int, frame_id: str = 'camera') -> Image:
     f = image_fields(arr, encoding)
     msg = Image(height=f['height'], width=f['width'], encoding=f['encoding'], is_bigendian=f['is_bigendian'],
                 step=f['step'], data=f['data'])
     msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
-    msg.header.frame_id = 'camera'
+    msg.header.frame_id = frame_id
     return msg
 
 

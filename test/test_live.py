@@ -569,3 +569,20 @@ def test_a_camera_pose_is_checked_and_an_unusable_one_leaves_the_last_in_use(dem
     assert rig.p._scorer._views, 'the episode saw the demo from the rollout camera'
     assert np.array_equal(next(iter(rig.p._scorer._views.values())).camera_pose, pose)
     rig.close()
+
+
+def test_the_colour_frame_id_tells_another_camera_and_its_matcher(demo_npz):
+    """Without camera poses, a colour image whose header names another camera than the demo's is matched by the
+    cross-view matcher (descriptors); the demo's own camera by sift. The start's answer says which."""
+    from rclpy.serialization import serialize_message
+    from rosmsgs import image
+
+    rig = Rig(demo_npz, point_dims='2d')  # colour alone: no depth, no camera_info, no pose
+    for bag, says in ((BAGS / 'drawer-open-v3' / 'rollout_000', '(sift)'),
+                      (BAGS / 'corner2' / 'drawer-open-v3' / 'rollout_000', '(descriptors)')):
+        f = read_frames(bag)[0]
+        rig.p.push('color', serialize_message(image(f.rgb, 'rgb8', f.stamp_ns, f.camera_frame)))
+        answer = rig.p.start_episode()
+        assert answer.success and says in answer.message, answer.message
+        assert rig.p.end_episode().success
+    rig.close()

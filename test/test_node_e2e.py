@@ -169,7 +169,7 @@ def test_a_signal_mid_episode_ends_the_episode_and_the_node_exits_0(demo_npz, cl
             client.executor_.spin_once(timeout_sec=0.05)
         deadline = time.monotonic() + 30
         for i, f in enumerate(frames, start=1):  # each frame once the last one is scored
-            pub.publish(image(f.rgb, 'rgb8', f.stamp_ns))
+            pub.publish(image(f.rgb, 'rgb8', f.stamp_ns, f.camera_frame))
             while len(rewards) < i and time.monotonic() < deadline:
                 client.executor_.spin_once(timeout_sec=0.05)
         assert len(rewards) == len(frames), open(log.name).read()

@@ -99,9 +99,9 @@ class Harness:
         if info:
             self.pub_info.publish(camera_info(frame.K, h, w, stamp))
         rgb = frame.rgb if rgb_encoding == 'rgb8' else frame.depth
-        self.pub_rgb.publish(image(rgb, rgb_encoding, stamp))
+        self.pub_rgb.publish(image(rgb, rgb_encoding, stamp, frame.camera_frame))  # the bag's camera
         if depth:
-            self.pub_depth.publish(image(frame.depth, '32FC1', stamp))
+            self.pub_depth.publish(image(frame.depth, '32FC1', stamp, frame.camera_frame))
 
     def wait_paired(self, n):
         self.spin_until(lambda: self.node.pipeline.counters.frames_paired >= n)

@@ -308,3 +308,15 @@ def test_a_killed_run_is_consistent_and_resume_finishes_it_as_if_never_killed(tm
         run(out, rollouts, '--resume')
         assert _md5s(out) == reference, point
         _consistent(out)
+
+
+def test_the_record_names_the_matcher_and_the_start_s_warnings_are_problems(tmp_path, demo_npz, capsys):
+    """A rollout of another camera (corner2) without poses, the cross-view matcher's weights missing: the episode is
+    scored by sift, its record says so, and the fallback's warning reaches the run's output."""
+    bag = BAGS / 'corner2' / TASKS[0] / 'rollout_000'
+    rc = _run(tmp_path / 'out', demo_npz, bag, '--no-plots', '--set', 'view_warp=off', '--set',
+              f'descriptors_weights={tmp_path / "missing.pt"}')
+    err = capsys.readouterr().err
+    assert rc == 0 and 'is matched with sift, which is unreliable across views' in err, err
+    rec = json.loads(next((tmp_path / 'out' / 'records').glob('*.json')).read_text())
+    assert rec['matcher'] == 'sift' and any('missing.pt' in p for p in rec['problems'])

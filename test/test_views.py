@@ -106,21 +106,28 @@ def test_a_bag_gives_its_camera_pose_from_tf_static():
 @pytest.mark.parametrize('task', ['drawer-open-v3', 'door-open-v3'])
 def test_across_two_calibrated_cameras_the_matches_are_true_and_the_success_ranks_first(task, flat_demos):
     """The bundled corner3 demo against corner2 rollouts of the same scenes: within 3 px of the true counterpart
-    (the sim's truth) with the camera poses, and not without them."""
+    (the sim's truth) with the camera poses; without them sift finds none, and the cross-view matcher
+    (descriptors, chosen because the cameras differ) finds some."""
     from p2r_ros.sim.truth import read_truth
 
     demo = flat_demos[task]
     demo_truth = read_truth(BAGS / task / 'demo_00')
-    returns = {}
+    returns, right = {}, {}
+    ways = {'poses': ({'view_warp': 'auto'}, 'geometry'), 'no poses': ({'view_warp': 'off'}, 'descriptors'),
+            'no poses, sift': ({'view_warp': 'off', 'cross_view_matcher': 'same'}, 'sift')}
     for rollout in ('rollout_000', 'rollout_003'):  # a success, and the wrong way
         path = BAGS / 'corner2' / task / rollout
         frames = read_frames(path)
         uv, visible, _ = demo_truth.counterpart(read_truth(path), demo.tracks_2d[0])
-        for warp in ('auto', 'off'):
-            record = EpisodeScorer(demo, scorer_config({'view_warp': warp})).score(frames)
-            right = float((np.linalg.norm(record.matched_points - uv, axis=1)[visible] < 3.0).mean())
-            assert right >= 0.8 if warp == 'auto' else right <= 0.2, (rollout, warp, right)
-            returns[rollout, warp] = record.episode_return
+        for way, (params, matcher) in ways.items():
+            record = EpisodeScorer(demo, scorer_config(params)).score(frames)
+            assert record.matcher == matcher, (way, record.matcher)
+            right[rollout, way] = float((np.linalg.norm(record.matched_points - uv, axis=1)[visible] < 3.0).mean())
+            returns[rollout, way] = record.episode_return
+        assert right[rollout, 'poses'] >= 0.8 and right[rollout, 'no poses, sift'] <= 0.2, (rollout, right)
+    # descriptors across the views, no poses: drawer 0.00 and 0.64, door 1.00 and 0.80 on the two rollouts
+    assert np.mean([right[r, 'no poses'] for r in ('rollout_000', 'rollout_003')]) >= 0.3, right
+    returns = {(r, 'auto'): v for (r, way), v in returns.items() if way == 'poses'}
     if task == 'drawer-open-v3' and returns['rollout_000', 'auto'] <= returns['rollout_003', 'auto']:
         # The matches above are right; the ranking rests on the demo's own tracks. On some CPUs (seen on an AMD
         # EPYC with AVX2, not on the machine these figures were first made on) Lucas-Kanade slides 7 of the
@@ -152,3 +159,39 @@ def test_a_demo_without_masks_ranks_every_success_above_every_failure(task):
     returns = {r: scorer.score(read_frames(BAGS / task / r)).episode_return
                for r in ('rollout_000', 'rollout_001', 'rollout_002', 'rollout_003')}
     assert min(returns['rollout_000'], returns['rollout_002']) > max(returns['rollout_001'], returns['rollout_003'])
+
+
+def test_a_bag_frame_and_its_prepared_demo_name_their_camera(flat_demos, tmp_path):
+    assert read_frames(BAGS / 'corner2' / 'drawer-open-v3' / 'rollout_000')[0].camera_frame == 'corner2_optical_frame'
+    demo = flat_demos['drawer-open-v3']
+    assert demo.metadata['camera_frame'] == 'corner3_optical_frame'
+    again = load_demo_npz(save_demo(demo, tmp_path / 'demo.npz'))
+    assert again.metadata['camera_frame'] == 'corner3_optical_frame'
+
+
+def test_another_camera_is_told_by_the_poses_where_both_are_known_else_by_the_frame_ids(flat_demos):
+    scorer = EpisodeScorer(flat_demos['drawer-open-v3'], scorer_config({}))
+    same = read_frames(BAGS / 'drawer-open-v3' / 'rollout_000')[0]
+    other = read_frames(BAGS / 'corner2' / 'drawer-open-v3' / 'rollout_000')[0]
+    assert scorer.other_camera(same) == ''  # its pose is 1.6 degrees off the demo's: below view_warp_min_deg
+    assert scorer.other_camera(other).startswith('the cameras are ')
+    assert scorer.other_camera(replace(same, camera_frame='somewhere_else')) == ''  # the poses say: the same camera
+    no_pose = replace(other, camera_pose=None)
+    assert scorer.other_camera(no_pose) == ("the demo was filmed in frame 'corner3_optical_frame', the rollout in "
+                                            "'corner2_optical_frame'")
+    assert scorer.other_camera(replace(no_pose, camera_frame='')) == ''  # nothing tells: the same camera
+
+
+def test_without_its_weights_the_cross_view_matcher_gives_way_to_the_matcher_and_says_so(flat_demos, tmp_path):
+    missing = tmp_path / 'missing.pt'
+    scorer = EpisodeScorer(flat_demos['drawer-open-v3'],
+                           scorer_config({'view_warp': 'off', 'descriptors_weights': str(missing)}))
+    scorer.warm_up()  # as the node does when it loads a demo (and logs the note)
+    note = scorer.cross_view_note
+    assert f'descriptor weights {missing} not found' in note and 'is matched with sift' in note, note
+    frames = read_frames(BAGS / 'corner2' / 'drawer-open-v3' / 'rollout_000')
+    start = scorer.start(frames[0])
+    assert start.matcher == 'sift' and start.warnings == (note,)
+    for f in frames[1:]:
+        scorer.step(f)
+    assert np.isfinite(scorer.end().episode_return)

@@ -98,6 +98,7 @@ class Bench:
                 fl = image_fields(arr, enc)
                 pair.append(Image(height=fl['height'], width=fl['width'], encoding=enc, is_bigendian=0,
                                   step=fl['step'], data=fl['data']))
+                pair[-1].header.frame_id = f.camera_frame  # the bag's camera (the demo's): the same view
             info = CameraInfo(height=f.rgb.shape[0], width=f.rgb.shape[1], k=[float(x) for x in f.K.ravel()])
             self.msgs.append((pair[0], pair[1], info))
         self.received: list[int] = []  # receipt times (ns) of the rewards
@@ -308,13 +309,15 @@ def node_path(cache: Path, repeats: int = 3) -> dict[str, Any]:
     frames = read_frames(rollout_bag)
     K = frames[0].K
 
-    def serialized(arr: np.ndarray, enc: str, stamp_ns: int) -> bytes:
+    def serialized(arr: np.ndarray, enc: str, stamp_ns: int, frame_id: str) -> bytes:
         f = images.image_fields(arr, enc)
         msg = Image(height=f['height'], width=f['width'], encoding=enc, is_bigendian=0, step=f['step'], data=f['data'])
         msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+        msg.header.frame_id = frame_id
         return serialize_message(msg)
 
-    raw = [(serialized(f.rgb, 'rgb8', f.stamp_ns), serialized(f.depth, '32FC1', f.stamp_ns)) for f in frames]
+    raw = [(serialized(f.rgb, 'rgb8', f.stamp_ns, f.camera_frame), serialized(f.depth, '32FC1', f.stamp_ns,
+                                                                             f.camera_frame)) for f in frames]
 
     def per_frame_ms(fn: Any) -> list[float]:
         runs = []

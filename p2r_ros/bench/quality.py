@@ -47,16 +47,18 @@ METHODS: dict[str, tuple[str, dict[str, Any], str]] = {
                  'difference of pose, its points where the calibrated cameras put them'),
     'p2r_mp4': ('p2r_video', {}, 'P2R with the demo read from its mp4 video (RGB only: 2-D points, no depth, no '
                 'mask; tier E)'),
-    'p2r_noview': ('p2r', {'view_warp': 'off'}, 'P2R without the camera poses (the demo as filmed, matched across '
-                   'views)'),
+    'p2r_noview': ('p2r', {'view_warp': 'off', 'cross_view_matcher': 'same'}, 'P2R without the camera poses (the '
+                   'demo as filmed, matched across views by sift)'),
+    'p2r_nopose': ('p2r', {'view_warp': 'off'}, 'P2R, default config, without the camera poses: across views the '
+                   'cross_view_matcher (descriptors)'),
     'p2r_desc': ('p2r', {'matcher': 'descriptors'}, 'P2R with the descriptors matcher (trained here: p2r-train '
                  'descriptors)'),
     'p2r_desc_noview': ('p2r', {'matcher': 'descriptors', 'view_warp': 'off'}, 'P2R with the descriptors matcher '
                         'and without the camera poses (an uncalibrated second camera)'),
     'p2r_desc_noview_3d': ('p2r', {'matcher': 'descriptors', 'view_warp': 'off', 'point_dims': 'auto'}, 'the same '
                            'with 3-D points, so that the 3-D alignment takes up the change of camera'),
-    'p2r_noview_3d': ('p2r', {'view_warp': 'off', 'point_dims': 'auto'}, 'P2R with 3-D points and without the camera '
-                      'poses (sift)'),
+    'p2r_noview_3d': ('p2r', {'view_warp': 'off', 'point_dims': 'auto', 'cross_view_matcher': 'same'}, 'P2R with '
+                      '3-D points and without the camera poses (sift)'),
     'p2r_delta': ('p2r', {'reward': 'goal_distance_delta'}, 'P2R, goal-distance delta'),
     'p2r_dtw': ('p2r', {'reward': 'dtw'}, 'P2R, DTW'),
     'p2r_sinkhorn': ('p2r', {'reward': 'sinkhorn'}, 'P2R, Sinkhorn OT (ROT-style)'),
@@ -71,7 +73,7 @@ METHODS: dict[str, tuple[str, dict[str, Any], str]] = {
 #: What `p2r-bench quality` runs unless --methods says otherwise; the learned matchers need torch (the descriptors
 #: matcher; LightGlue's its own venv), and p2r_mp4 needs the demos' videos (tier E).
 DEFAULT_METHODS = tuple(m for m in METHODS if m not in ('p2r_aliked', 'p2r_disk', 'p2r_mp4', 'p2r_desc',
-                                                         'p2r_desc_noview', 'p2r_desc_noview_3d'))
+                                                         'p2r_desc_noview', 'p2r_desc_noview_3d', 'p2r_nopose'))
 
 
 @dataclass

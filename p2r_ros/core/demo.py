@@ -434,6 +434,7 @@ def demo_from_selection(frames: Sequence[Frame], sel: SeedSelection, config: Any
         'stamps_ns': [int(f.stamp_ns) for f in frames],
         'dims': 3 if use_3d and tracks_3d is not None else 2,
         'seed_index': np.flatnonzero(keep).tolist(),
+        'camera_frame': str(frames[0].camera_frame or ''),  # which camera filmed it (the colour frame_id)
     }
     return DemoTracks(
         tracks_2d=tracks[:, keep].astype(np.float32),

@@ -10,6 +10,7 @@ says what an episode longer than that lost).
 
 from __future__ import annotations
 
+import dataclasses
 from collections import OrderedDict, deque
 from dataclasses import dataclass
 from typing import Any, Iterable
@@ -25,7 +26,7 @@ from p2r_ros.core.reward import RunningSum, make_reward
 from p2r_ros.core.track import PointTracker, make_tracker
 from p2r_ros.core.types import DemoTracks, EpisodeRecord, Frame
 from p2r_ros.core.views import camera_change, demo_in_view, same_pose
-from p2r_ros.errors import EpisodeStateError, InputError
+from p2r_ros.errors import BackendError, EpisodeStateError, InputError
 
 #: ``point_dims``: auto (3-D when demo and rollout both have depth and intrinsics), 2d, or 3d.
 POINT_DIMS = ('auto', '2d', '3d')
@@ -42,6 +43,8 @@ class StartResult:
         alignment: the fitted transform.
         dims: 2 or 3.
         warnings: what the caller should tell the user (e.g. a rollout of another size than the demo).
+        matcher: the matcher that found the points (``matcher``, or ``cross_view_matcher`` where the demo's
+            camera is not the rollout's); ``'geometry'`` where the calibrated cameras placed them.
     """
 
     reward: float
@@ -50,6 +53,7 @@ class StartResult:
     alignment: Alignment
     dims: int
     warnings: tuple[str, ...] = ()
+    matcher: str = ''
 
 
 class EpisodeScorer:
@@ -63,6 +67,8 @@ class EpisodeScorer:
         self.demo = demo
         self.config = config
         self.matcher = matcher if matcher is not None else make_matcher(config)
+        self._cross: PointMatcher | None = None  # cross_view_matcher, built on first use (or by warm_up)
+        self._cross_error = ''
         self._tracker_given = tracker
         self._views: OrderedDict[tuple, DemoTracks] = OrderedDict()  # the demo seen from other cameras
         self._active = False
@@ -70,11 +76,52 @@ class EpisodeScorer:
 
     def warm_up(self) -> None:
         """Do ahead of the first episode what its start would otherwise wait for: compile (or load) the
-        per-frame kernels and let the matcher prepare the demo's first frame (its features, when it keeps any)."""
+        per-frame kernels, build ``cross_view_matcher`` (:attr:`cross_view_note` says when it cannot be), and let
+        the matchers prepare the demo's first frame (its features, when they keep any)."""
         kernels.warm_up()
-        prepare = getattr(self.matcher, 'prepare_demo', None)
-        if prepare is not None:
-            prepare(self.demo.first_rgb)
+        cross = self.cross_view_matcher()[0]
+        for matcher in (self.matcher,) if cross is self.matcher else (self.matcher, cross):
+            prepare = getattr(matcher, 'prepare_demo', None)
+            if prepare is not None:
+                prepare(self.demo.first_rgb)
+
+    @property
+    def cross_view_note(self) -> str:
+        """Why ``cross_view_matcher`` cannot be used ('' when it can, or has not been tried)."""
+        return self._cross_error
+
+    def cross_view_matcher(self) -> tuple[PointMatcher, str, tuple[str, ...]]:
+        """The matcher for a rollout camera that is not the demo's, its name, and the warning when it is
+        unavailable (``matcher`` is used then)."""
+        name = self.config.cross_view_matcher
+        if name in ('same', self.config.matcher):
+            return self.matcher, self.config.matcher, ()
+        if self._cross is None and not self._cross_error:
+            try:
+                self._cross = make_matcher(dataclasses.replace(self.config, matcher=name))
+            except BackendError as err:
+                self._cross_error = (f'the {name} matcher (cross_view_matcher) is unavailable ({err}); a rollout '
+                                     f'camera that is not the demo\'s is matched with {self.config.matcher}, which '
+                                     'is unreliable across views')
+        if self._cross is None:
+            return self.matcher, self.config.matcher, (self._cross_error,)
+        return self._cross, name, ()
+
+    def other_camera(self, frame: Frame) -> str:
+        """Why ``frame``'s camera is not the demo's ('' when it is, or when nothing tells): by the poses where
+        both are known (farther apart than ``view_warp_min_deg`` or ``view_warp_min_m``), else by the colour
+        frame_ids."""
+        demo = self.demo
+        if demo.camera_pose is not None and frame.camera_pose is not None:
+            angle, distance = camera_change(demo.camera_pose, frame.camera_pose)
+            deg = float(np.degrees(angle))
+            if deg > self.config.view_warp_min_deg or distance > self.config.view_warp_min_m:
+                return f'the cameras are {deg:.1f} deg and {distance:.3f} m apart'
+            return ''
+        ours, theirs = str(demo.metadata.get('camera_frame') or ''), frame.camera_frame
+        if ours and theirs and ours != theirs:
+            return f'the demo was filmed in frame {ours!r}, the rollout in {theirs!r}'
+        return ''
 
     # -- state -----------------------------------------------------------------
     def _reset(self) -> None:
@@ -89,6 +136,7 @@ class EpisodeScorer:
         self._last_reward = 0.0
         self._matched = np.zeros((0, 2), np.float32)
         self._confidence = np.zeros(0, np.float32)
+        self._matcher_name = ''
         self.points_2d = np.zeros((0, 2), np.float32)
         self.visible = np.zeros(0, bool)
         limit = int(self.config.max_episode_frames)
@@ -190,9 +238,15 @@ class EpisodeScorer:
         if demo is not self.demo and self.config.view_match == 'geometry':
             # Calibrated cameras: the demo's points lie where the rollout camera sees them.
             result = MatchResult(demo.tracks_2d[0].copy(), np.ones(demo.num_points, np.float32))
+            matcher_name = 'geometry'
         else:
-            result = self.matcher.match(demo.first_rgb, demo.tracks_2d[0], frame.rgb,
-                                        demo_mask=demo.first_agent_mask, rollout_mask=frame.agent_mask)
+            matcher, matcher_name = self.matcher, self.config.matcher
+            if demo is self.demo and self.other_camera(frame):
+                # Another camera, and the demo was not moved into its view: the cross-view matcher.
+                matcher, matcher_name, more = self.cross_view_matcher()
+                warnings += more
+            result = matcher.match(demo.first_rgb, demo.tracks_2d[0], frame.rgb,
+                                   demo_mask=demo.first_agent_mask, rollout_mask=frame.agent_mask)
         matched = np.asarray(result.points, np.float32)
         h, w = frame.size
         matched[:, 0] = np.clip(matched[:, 0], 0, w - 1)
@@ -228,10 +282,11 @@ class EpisodeScorer:
         self._prev_3d = x0 if dims == 3 else None
         self._matched = matched
         self._confidence = np.asarray(result.confidence, np.float32)
+        self._matcher_name = matcher_name
         self.points_2d = matched.copy()
         self.visible = np.ones(len(matched), bool)
         reward = self._score(x0, frame.stamp_ns)
-        return StartResult(reward, matched, self._confidence, alignment, dims, warnings)
+        return StartResult(reward, matched, self._confidence, alignment, dims, warnings, matcher_name)
 
     def _size_check(self, demo: DemoTracks, frame: Frame, dims: int) -> tuple[str, ...]:
         """The warning for a rollout of another image size than the demo's: it is scored all the same."""
@@ -315,6 +370,7 @@ class EpisodeScorer:
             frames=self._return.count,
             limit_note=self.limit_note,
             rewards_limited=self.rewards_limited,
+            matcher=self._matcher_name,
         )
         self._reset()
         return record

@@ -27,6 +27,7 @@ class Frame:
         stamp_ns: capture time, integer nanoseconds.
         camera_pose: ``(4, 4) float64`` the camera's optical frame in the world (``world = R @ optical + t``),
             from ``/tf_static``, a ``TransformStamped`` topic or parameters; ``None`` when unknown.
+        camera_frame: the colour image's ``header.frame_id`` (which camera filmed it); ``''`` when unknown.
     """
 
     rgb: np.ndarray
@@ -35,6 +36,7 @@ class Frame:
     agent_mask: np.ndarray | None = None
     stamp_ns: int = 0
     camera_pose: np.ndarray | None = None
+    camera_frame: str = ''
 
     @property
     def size(self) -> tuple[int, int]:
@@ -163,6 +165,7 @@ class EpisodeRecord:
         frames: the frames scored (L, or more when ``truncated``).
         limit_note: what ``max_episode_frames`` cost this episode ('' when nothing).
         rewards_limited: the limit changed rewards themselves (the sinkhorn variant's history), not only the record.
+        matcher: what found the points in the first frame (:attr:`StartResult.matcher`).
     """
 
     rewards: np.ndarray
@@ -178,3 +181,4 @@ class EpisodeRecord:
     frames: int = 0
     limit_note: str = ''
     rewards_limited: bool = False
+    matcher: str = ''

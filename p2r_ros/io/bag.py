@@ -219,6 +219,8 @@ class BagFrameReader:
         #: The root frame that :attr:`camera_pose` is expressed in, and the colour frame it is the pose of
         #: ('' while unknown).
         self.pose_root = self.pose_frame = ''
+        #: The colour images' ``header.frame_id`` (the first one's; '' while unknown), given to every frame.
+        self.camera_frame = ''
         self.topics = topics
         self.tolerance_ns = int(tolerance_s * 1e9)
         self.use_depth = use_depth and bool(topics.depth)
@@ -326,6 +328,8 @@ class BagFrameReader:
                 if role == 'scalar':
                     self.scalars[conn.topic].append((int(log_ns), float(msg.data)))
                     continue
+                if role == 'color' and not self.camera_frame:
+                    self.camera_frame = str(msg.header.frame_id).lstrip('/')
                 if role == 'color' and pose_pending:
                     pose_pending = False
                     self._resolve_pose(transforms, str(msg.header.frame_id))
@@ -402,7 +406,8 @@ class BagFrameReader:
         """The :class:`Frame` of a paired colour image; what could not be paired is a problem."""
         t, tol = self.topics, self.tolerance_ns
         rgb = paired.color
-        frame = Frame(rgb=rgb, K=paired.info, stamp_ns=paired.stamp_ns, camera_pose=self.camera_pose)
+        frame = Frame(rgb=rgb, K=paired.info, stamp_ns=paired.stamp_ns, camera_pose=self.camera_pose,
+                      camera_frame=self.camera_frame)
         for role, topic in (('depth', t.depth), ('mask', t.agent_mask)):
             if role in paired.missing:
                 self._problem(f'some frames on {t.color} have no {role} within {tol / 1e9:.3f} s on {topic}')
