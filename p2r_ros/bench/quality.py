@@ -30,7 +30,8 @@ from p2r_ros.sim.dataset import task_dirs
 
 #: name -> (kind, scorer overrides, description)
 METHODS: dict[str, tuple[str, dict[str, Any], str]] = {
-    'p2r': ('p2r', {}, 'P2R, default config (2-D points, rigid point selection, sift matcher, goal distance)'),
+    'p2r': ('p2r', {}, 'P2R, default config (2-D points, rigid point selection, sift within one camera and '
+            'descriptors across cameras, goal distance)'),
     'p2r_3d': ('p2r', {'point_dims': 'auto'}, 'P2R with 3-D points (metres) and the rollout\'s rigid filter'),
     'p2r_motion': ('p2r', {'point_selection': 'motion'}, 'P2R keeping the moving tracks that are not the agent\'s '
                    '(the point selection before rigid)'),
