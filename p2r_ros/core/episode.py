@@ -113,15 +113,20 @@ class EpisodeScorer:
         frame_ids."""
         demo = self.demo
         if demo.camera_pose is not None and frame.camera_pose is not None:
-            angle, distance = camera_change(demo.camera_pose, frame.camera_pose)
-            deg = float(np.degrees(angle))
-            if deg > self.config.view_warp_min_deg or distance > self.config.view_warp_min_m:
-                return f'the cameras are {deg:.1f} deg and {distance:.3f} m apart'
-            return ''
+            return self._pose_gap(frame)
         ours, theirs = str(demo.metadata.get('camera_frame') or ''), frame.camera_frame
         if ours and theirs and ours != theirs:
             return f'the demo was filmed in frame {ours!r}, the rollout in {theirs!r}'
         return ''
+
+    def _pose_gap(self, frame: Frame) -> str:
+        """How far ``frame``'s camera is from the demo's where that is more than ``view_warp_min_deg`` or
+        ``view_warp_min_m`` ('' where it is not; both poses must be known)."""
+        angle, distance = camera_change(self.demo.camera_pose, frame.camera_pose)
+        deg = float(np.degrees(angle))
+        if deg <= self.config.view_warp_min_deg and distance <= self.config.view_warp_min_m:
+            return ''
+        return f'the cameras are {deg:.1f} deg and {distance:.3f} m apart'
 
     # -- state -----------------------------------------------------------------
     def _reset(self) -> None:
@@ -184,10 +189,8 @@ class EpisodeScorer:
             return demo, ()
         if same_pose(demo.camera_pose, frame.camera_pose):
             return demo, ()
-        if self.config.view_warp == 'auto':
-            angle, distance = camera_change(demo.camera_pose, frame.camera_pose)
-            if np.degrees(angle) <= self.config.view_warp_min_deg and distance <= self.config.view_warp_min_m:
-                return demo, ()  # a small change: the matcher copes, and follows what the scene moved
+        if self.config.view_warp == 'auto' and not self._pose_gap(frame):
+            return demo, ()  # a small change: the matcher copes, and follows what the scene moved
         if frame.K is None:
             return demo, ('the rollout camera is not the demo\'s (their poses differ), but without its camera_info '
                           'the demo cannot be moved into its view; matching across views is unreliable',)
