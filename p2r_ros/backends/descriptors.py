@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from p2r_ros.backends.dinov2 import soft_argmax_rows
 from p2r_ros.core.match import ContentCache, MatchResult, _check_inputs, carry_points
 from p2r_ros.errors import BackendError
 
@@ -232,21 +233,3 @@ def bilinear(fmap: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return ((1 - ay) * ((1 - ax) * fmap[y0, x0] + ax * fmap[y0, x1])
             + ay * ((1 - ax) * fmap[y1, x0] + ax * fmap[y1, x1])).astype(np.float32)
 
-
-def soft_argmax_rows(sim: np.ndarray, best: np.ndarray, gh: int, gw: int, *, radius: int = 1,
-                     temperature: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`p2r_ros.backends.dinov2.soft_argmax` for many maps at once: row ``k`` of ``sim (n, gh * gw)`` is
-    a flattened ``(gh, gw)`` map whose peak is cell ``best[k]``. Returns fractional ``(i, j)`` arrays ``(n,)``;
-    cells of the window outside the map weigh nothing."""
-    i, j = np.divmod(best.astype(np.int64), gw)
-    off = np.arange(-radius, radius + 1)
-    ii = (i[:, None, None] + off[None, :, None]) + np.zeros_like(off)[None, None, :]
-    jj = (j[:, None, None] + off[None, None, :]) + np.zeros_like(off)[None, :, None]
-    ii, jj = ii.reshape(len(best), -1), jj.reshape(len(best), -1)
-    inside = (ii >= 0) & (ii < gh) & (jj >= 0) & (jj < gw)
-    cells = np.clip(ii, 0, gh - 1) * gw + np.clip(jj, 0, gw - 1)
-    win = np.take_along_axis(sim, cells, axis=1).astype(np.float64)
-    win = np.where(inside, win, -np.inf)
-    wts = np.exp((win - win.max(axis=1, keepdims=True)) / temperature)
-    wts /= wts.sum(axis=1, keepdims=True)
-    return (wts * ii).sum(axis=1), (wts * jj).sum(axis=1)

@@ -169,13 +169,26 @@ def soft_argmax(sim: np.ndarray, i: int, j: int, *, radius: int = 1, temperature
     """Sub-patch peak of a similarity map ``(gh, gw)`` around its argmax ``(i, j)``: softmax-weighted mean
     of the patch indices in a ``(2r+1)^2`` window. Returns fractional ``(i, j)``."""
     gh, gw = sim.shape
-    i0, i1 = max(0, i - radius), min(gh, i + radius + 1)
-    j0, j1 = max(0, j - radius), min(gw, j + radius + 1)
-    win = sim[i0:i1, j0:j1].astype(np.float64)
-    wts = np.exp((win - win.max()) / temperature)
-    wts /= wts.sum()
-    ii, jj = np.mgrid[i0:i1, j0:j1]
-    return float((wts * ii).sum()), float((wts * jj).sum())
+    fi, fj = soft_argmax_rows(sim.reshape(1, -1), np.array([i * gw + j]), gh, gw, radius=radius,
+                              temperature=temperature)
+    return float(fi[0]), float(fj[0])
+def soft_argmax_rows(sim: np.ndarray, best: np.ndarray, gh: int, gw: int, *, radius: int = 1,
+                     temperature: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`soft_argmax` for many maps at once: row ``k`` of ``sim (n, gh * gw)`` is
+    a flattened ``(gh, gw)`` map whose peak is cell ``best[k]``. Returns fractional ``(i, j)`` arrays ``(n,)``;
+    cells of the window outside the map weigh nothing."""
+    i, j = np.divmod(best.astype(np.int64), gw)
+    off = np.arange(-radius, radius + 1)
+    ii = (i[:, None, None] + off[None, :, None]) + np.zeros_like(off)[None, None, :]
+    jj = (j[:, None, None] + off[None, None, :]) + np.zeros_like(off)[None, :, None]
+    ii, jj = ii.reshape(len(best), -1), jj.reshape(len(best), -1)
+    inside = (ii >= 0) & (ii < gh) & (jj >= 0) & (jj < gw)
+    cells = np.clip(ii, 0, gh - 1) * gw + np.clip(jj, 0, gw - 1)
+    win = np.take_along_axis(sim, cells, axis=1).astype(np.float64)
+    win = np.where(inside, win, -np.inf)
+    wts = np.exp((win - win.max(axis=1, keepdims=True)) / temperature)
+    wts /= wts.sum(axis=1, keepdims=True)
+    return (wts * ii).sum(axis=1), (wts * jj).sum(axis=1)
 
 
 def patch_to_pixel(ij: np.ndarray, h: int, w: int, hr: int, wr: int) -> np.ndarray:
@@ -234,12 +247,8 @@ class DinoV2Matcher:
         best = sim.argmax(axis=1)
         back = (fr.reshape(-1, c)[best] @ fd.reshape(-1, c).T).argmax(axis=1)  # rollout patch -> demo patch
         mutual = back == src[:, 0] * fd.shape[1] + src[:, 1]
-        out = np.zeros_like(pts)
-        conf = np.zeros(len(pts), np.float32)
         h, w = rollout_rgb.shape[:2]
-        for k in range(len(pts)):
-            bi, bj = divmod(int(best[k]), gw)
-            fi, fj = soft_argmax(sim[k].reshape(gh, gw), bi, bj, radius=self.radius, temperature=self.temperature)
-            out[k] = patch_to_pixel(np.array([fi, fj]), h, w, hr, wr)
-            conf[k] = float(np.clip(sim[k, best[k]], 0, 1)) * (1.0 if mutual[k] else 0.3)
-        return MatchResult(out.astype(np.float32), conf)
+        fi, fj = soft_argmax_rows(sim, best, gh, gw, radius=self.radius, temperature=self.temperature)
+        out = patch_to_pixel(np.stack([fi, fj], axis=1), h, w, hr, wr)
+        conf = np.clip(sim[np.arange(len(pts)), best], 0, 1) * np.where(mutual, 1.0, 0.3)
+        return MatchResult(out.astype(np.float32), conf.astype(np.float32))
