@@ -18,15 +18,15 @@ from typing import Any, Mapping
 from p2r_ros.backends.dinov2 import ARCHS as DINOV2_ARCHS
 from p2r_ros.core.align import ALIGNMENTS
 from p2r_ros.core.episode import POINT_DIMS
-from p2r_ros.core.match import MATCHER_FACTORIES
+from p2r_ros.core.match import matcher_names
 from p2r_ros.core.reward import REWARD_CLASSES
-from p2r_ros.core.track import TRACKER_FACTORIES
+from p2r_ros.core.track import tracker_names
 from p2r_ros.errors import ConfigError
 from p2r_ros.io.bag import CameraTopics
 from p2r_ros.io.sync import DEFAULT_TOLERANCE_S
 
-TRACKERS = tuple(TRACKER_FACTORIES)
-MATCHERS = tuple(MATCHER_FACTORIES)
+TRACKERS = tracker_names()
+MATCHERS = matcher_names()
 REWARDS = tuple(REWARD_CLASSES)
 POINT_SELECTIONS = ('rigid', 'motion')
 #: When a change made at run time (``ros2 param set``) takes effect.
@@ -198,6 +198,10 @@ SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
               'docs/benchmark_findings.md).'),
     ParamSpec('cotracker_repo', '', 'Local clone of facebookresearch/co-tracker used through torch.hub.'),
     ParamSpec('cotracker_checkpoint', '', 'Path to the CoTracker3 online checkpoint (scaled_online.pth).'),
+    ParamSpec('ptrack_weights', '', 'Weights of the ptrack tracker (written by p2r-train tracker); empty takes '
+              'the ones shipped with the package.'),
+    ParamSpec('ptrack_visible_threshold', 0.5, 'The ptrack tracker calls a point visible above this probability; '
+              'a hidden point keeps its last visible position.', low=0.0, high=1.0),
 )
 
 _BAG = CameraTopics()  # the sim recorder's topics

@@ -179,6 +179,11 @@ def _summary(counts: Mapping[str, int]) -> str:
     return ', '.join(f'{n} {cause.replace("_", " ")}' for cause, n in counts.items() if n)
 
 
+#: Parameters that name a weights file: a new value must be a file when it is set (not when an episode first
+#: needs it).
+WEIGHT_FILE_PARAMETERS = ('descriptors_weights', 'ptrack_weights', 'cotracker_checkpoint', 'dinov2_checkpoint')
+
+
 class LivePipeline:
     """Pairing, queue, worker, demo and episode of the live reward, driven by plain calls.
 
@@ -216,6 +221,7 @@ class LivePipeline:
         self._pause_told = False  # the running pause of the colour stream was logged
         self._colour_since_end = 0
         self._ended_once = False
+        self._ended_ns = -1  # when the last episode ended (clock), -1 before the first
         self._problem: Problem | None = None
         self._camera_pose: np.ndarray | None = None  # (4, 4) of the colour camera in the world, or None
         self._latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
@@ -242,6 +248,11 @@ class LivePipeline:
                     new[name] = ALL_SPECS[name].validate(value)
             scorer_config({k: new[k] for k in SCORER_SPECS})
             node_config({k: new[k] for k in NODE_SPECS})
+            for name in WEIGHT_FILE_PARAMETERS:
+                path = new.get(name)
+                if path and path != self.values.get(name) and not Path(path).is_file():
+                    return (f'{name}: {path} is not a file; give a weights file (the one it names stays in use), or '
+                            '"" for the shipped one')
             if new['demo_path'] != self.values['demo_path'] or any(
                     new[k] != self.values[k] for k in NODE_SPECS if k.startswith('demo_')):
                 if not new['demo_path']:
@@ -441,9 +452,10 @@ class LivePipeline:
             if ep is None:
                 return Answer(False, 'no episode is running; call ~/start_episode first')
             if ep.first_stamp_ns < 0:
+                why = self._why_no_frame(self.clock())  # before _end, which forgets the newest frame
                 self._end(cancelled=True)
                 return Answer(False, 'no episode was running: the armed one was cancelled before a frame started '
-                                     f'it ({self._why_no_frame(self.clock())})')
+                                     f'it ({why})')
         self._drain(END_DRAIN_S)
         with self._lock:
             if self._episode is not ep:  # ended meanwhile by another caller
@@ -663,7 +675,8 @@ class LivePipeline:
             why = f'no frame on {t.color} since the last episode ended'
         else:
             why = f'no frame received yet on {t.color}{with_what}'
-        if self._problem is not None:
+        # A problem seen before the last episode ended belongs to that episode, not to this start.
+        if self._problem is not None and self._problem.at_ns >= self._ended_ns:
             why += f'; last problem: {self._problem.aged(now)}'
         return why
 
@@ -710,6 +723,7 @@ class LivePipeline:
         self._latest = None
         self._colour_since_end = 0
         self._ended_once = True
+        self._ended_ns = self.clock()
         with self._cv:
             self._queue.clear()
 

@@ -169,7 +169,27 @@ class RewardNode(Node):
         super().destroy_node()
 
 
+USAGE_EPILOG = '''ROS arguments follow --ros-args, e.g.
+  reward_node --ros-args --params-file config/p2r_reward.yaml -p demo_path:=demo.npz \\
+    -r color/image_raw:=/camera/color/image_raw -r depth/image_raw:=/camera/depth/image_raw \\
+    -r color/camera_info:=/camera/color/camera_info
+Topics, services and parameters: msg_docs/ (README.md, topics.md, services.md, parameters.md).'''
+
+
+def parse_cli(argv: list[str]) -> None:
+    """Check the arguments that are not ROS arguments: ``--help`` prints the usage and exits 0, anything else
+    unknown exits 2 with the usage (argparse's convention), before any ROS set-up."""
+    import argparse
+
+    from rclpy.utilities import remove_ros_args
+
+    parser = argparse.ArgumentParser(prog='reward_node', description=__doc__.splitlines()[0],
+                                     epilog=USAGE_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.parse_args(remove_ros_args(args=list(argv))[1:])
+
+
 def main(args: list[str] | None = None) -> int:
+    parse_cli(sys.argv if args is None else args)
     # The executor thread (receiving images) and the worker (scoring) share the GIL; a shorter
     # switch interval than Python's 5 ms lets received images through sooner (docs/performance.md).
     sys.setswitchinterval(SWITCH_INTERVAL_S)

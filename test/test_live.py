@@ -225,8 +225,9 @@ def test_colour_without_depth_mid_episode_is_warned_throttled_counted_and_aged(r
     assert warned[1].endswith('(62 so far); check that /camera/depth/image_raw is published, or set point_dims 2d '
                               '(and 60 more like it in the last 2.0 s)'), warned[1]
     rig.clock.advance(60)
-    assert '; last problem: colour frames on /camera/color/image_raw are dropped: no depth' in \
-           rig.p.start_episode().message
+    # The problem belonged to the episode that ended: the next start does not report it as its own (probe R9) ...
+    assert 'last problem' not in rig.p.start_episode().message
+    # ... and /diagnostics keeps it, with its age.
     assert rig.p.diagnostics().values['last_problem'].endswith(' s ago)')
 
 

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from p2r_ros.backends.checkpoint import read_checkpoint
 from p2r_ros.backends.dinov2 import soft_argmax_rows
 from p2r_ros.core.match import ContentCache, MatchResult, _check_inputs, carry_points
 from p2r_ros.errors import BackendError
@@ -97,22 +98,16 @@ def save_weights(net: Any, path: str | Path, *, dim: int, widths: tuple[int, int
 
 def load_weights(path: str | Path) -> tuple[Any, dict[str, Any]]:
     """The network of a weights file in eval mode, and the file's header (dim, widths, input_px, info)."""
-    torch = _torch()
+    _torch()
     path = Path(path)
     hint = 'train them with p2r-train descriptors, or set descriptors_weights to a file it wrote'
-    if not path.is_file():
-        raise BackendError(f'descriptor weights {path} not found; {hint}')
-    try:
-        blob = torch.load(path, map_location='cpu', weights_only=True)
-    except Exception as err:
-        raise BackendError(f'descriptor weights {path} are unreadable ({type(err).__name__}: {err}); {hint}') from err
-    if not isinstance(blob, dict) or blob.get('format') != FORMAT:
-        raise BackendError(f'{path} is not a p2r descriptors file (format {FORMAT}); {hint}')
+    blob = read_checkpoint(path, what='descriptor weights', fmt=FORMAT, hint=hint)
     net = build_net(int(blob['dim']), tuple(int(w) for w in blob['widths']))
     try:
         net.load_state_dict(blob['state_dict'], strict=True)
-    except RuntimeError as err:
-        raise BackendError(f'descriptor weights {path} do not fit their network: {err}; {hint}') from err
+    except (RuntimeError, KeyError) as err:
+        reason = str(err).strip().splitlines()[0][:160]
+        raise BackendError(f'descriptor weights {path} do not fit their network ({reason}); {hint}') from None
     header = {k: blob[k] for k in ('dim', 'widths', 'input_px', 'info')}
     return net.eval(), header
 

@@ -3,6 +3,7 @@
     p2r-bench quality  --data .cache/bench --tiers A B C --report docs/benchmarks.md
     p2r-bench quality  --quick --data bags            # the plumbing check the tests run
     p2r-bench points   --data .cache/bench --tiers A D   # points, tracks, matches against the sim's truth
+    p2r-bench gap      --data .cache/bench --tiers A D   # the gap to the oracle, stage by stage
     p2r-bench latency                                 # 640x480 RGB-D, node vs a bare rclpy subscriber
     p2r-bench node-path                               # the node's per-frame receive and worker cost, no DDS
     p2r-bench view-start                              # episode start at 640x480 on another calibrated camera
@@ -93,6 +94,20 @@ def main(argv: list[str] | None = None) -> int:
     pt.add_argument('--json', default=None, help='write raw results here')
     pt.add_argument('--markdown', default=None, help='write the tables here')
     pt.add_argument('--set', action='append', default=[], metavar='NAME=VALUE', dest='overrides',
+                    help='a scorer parameter (repeatable)')
+    gp = sub.add_parser('gap', help='the gap to the oracle by stage: selection, demo tracks, matches and rollout tracks '
+                        'each replaced by the sim\'s truth')
+    gp.add_argument('--data', default='.cache/bench', help='folder of tier datasets (tierA/, tierD/, ...)')
+    gp.add_argument('--tiers', nargs='+', default=['A', 'D'], choices=TIERS)
+    gp.add_argument('--quick', action='store_true', help='treat --data as one dataset (e.g. bags)')
+    gp.add_argument('--demos', type=int, default=3, help='demos per task')
+    gp.add_argument('--rollouts', type=int, default=None, help='only the first N rollouts of a task')
+    gp.add_argument('--workers', type=int, default=2)
+    gp.add_argument('--tasks', nargs='+', default=None, help='only these task folders')
+    gp.add_argument('--variants', nargs='+', default=None, help='only these variants (default: all)')
+    gp.add_argument('--json', default=None, help='write raw results here')
+    gp.add_argument('--markdown', default=None, help='write the tables here')
+    gp.add_argument('--set', action='append', default=[], metavar='NAME=VALUE', dest='overrides',
                     help='a scorer parameter (repeatable)')
     lat = sub.add_parser('latency', help='live latency and sustained rate (640x480 RGB-D)')
     lat.add_argument('--cache', default='.cache/bench/latency')
@@ -192,6 +207,33 @@ def main(argv: list[str] | None = None) -> int:
                 d, workers=args.workers, tasks=args.tasks, max_demos=args.demos, max_rollouts=args.rollouts,
                 overrides=overrides)
             tables.append(points.format_table(points.summarize(res), f'tier {key}' if key else str(d)))
+            print(tables[-1], flush=True)
+        if args.json:
+            Path(args.json).write_text(json.dumps(results, indent=1))
+        if args.markdown:
+            Path(args.markdown).write_text('\n'.join(tables))
+        return 0
+    if args.cmd == 'gap':
+        from p2r_ros.bench import gap
+
+        overrides = parse_overrides(args.overrides)
+        scorer_config(overrides)
+        variants = tuple(args.variants or gap.VARIANTS)
+        unknown = [v for v in variants if v not in gap.VARIANTS]
+        if unknown:
+            raise P2RError(f'unknown variant(s) {", ".join(unknown)}; choose from {", ".join(gap.VARIANTS)}')
+        sets = {'': Path(args.data)} if args.quick else {k: Path(args.data) / f'tier{k}' for k in args.tiers}
+        results, tables = {}, []
+        for key, d in sets.items():
+            if not d.is_dir():
+                print(f'p2r-bench: {d} is missing; record it with `p2r-bench quality --tiers {key} --generate`',
+                      file=sys.stderr)
+                return 2
+            print(f'gap: evaluating {d}', flush=True)
+            results[key or str(d)] = res = gap.evaluate_tier(
+                d, workers=args.workers, tasks=args.tasks, max_demos=args.demos, max_rollouts=args.rollouts,
+                overrides=overrides, variants=variants)
+            tables.append(gap.format_table(gap.summarize(res), f'tier {key}' if key else str(d)))
             print(tables[-1], flush=True)
         if args.json:
             Path(args.json).write_text(json.dumps(results, indent=1))

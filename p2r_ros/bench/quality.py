@@ -32,6 +32,8 @@ from p2r_ros.sim.dataset import task_dirs
 METHODS: dict[str, tuple[str, dict[str, Any], str]] = {
     'p2r': ('p2r', {}, 'P2R, default config (2-D points, rigid point selection, sift within one camera and '
             'descriptors across cameras, goal distance)'),
+    'p2r_lk': ('p2r', {'tracker': 'lk'}, 'P2R with the Lucas-Kanade tracker (the fast option)'),
+    'p2r_ptrack': ('p2r', {'tracker': 'ptrack'}, 'P2R with the ptrack tracker (trained here: p2r-train tracker)'),
     'p2r_3d': ('p2r', {'point_dims': 'auto'}, 'P2R with 3-D points (metres) and the rollout\'s rigid filter'),
     'p2r_motion': ('p2r', {'point_selection': 'motion'}, 'P2R keeping the moving tracks that are not the agent\'s '
                    '(the point selection before rigid)'),

@@ -3,6 +3,7 @@
     p2r-sim record --task drawer-open-v3 --mode expert --out ep_bag
     p2r-sim dataset --tasks drawer-open-v3 door-open-v3 --episodes 50 --out .cache/dataset
     p2r-sim multiview --episodes 3 --out .cache/train/mv   # several cameras at once: p2r-train descriptors
+    p2r-sim trackdata --out .cache/train/tracks           # clips with true tracks: p2r-train tracker
 """
 
 from __future__ import annotations
@@ -80,8 +81,32 @@ def main(argv: list[str] | None = None) -> int:
     mv.add_argument('--seed', type=int, default=0)
     mv.add_argument('--workers', type=int, default=2)
     mv.add_argument('--out', required=True)
+    from p2r_ros.sim.trackdata import TRAIN_TASKS as TRACK_TASKS
+
+    td = sub.add_parser('trackdata', help='training clips for the learned tracker: randomized scenes and Meta-World '
+                        'episodes of the training tasks, with true tracks and visibility (p2r-train tracker)')
+    td.add_argument('--out', required=True)
+    td.add_argument('--scenes', type=int, default=700, help='randomized-scene clips (default 700)')
+    td.add_argument('--episodes', type=int, default=70, help='Meta-World episodes, 3 clips each (default 70)')
+    td.add_argument('--tasks', nargs='+', default=list(TRACK_TASKS),
+                    help='Meta-World training tasks (default: all of the allowed list)')
+    td.add_argument('--frames', type=int, default=24, help='frames per clip (default 24)')
+    td.add_argument('--seed', type=int, default=0, help='another seed gives a disjoint set (validation: 1)')
+    td.add_argument('--workers', type=int, default=2)
     args = parser.parse_args(argv)
     from p2r_ros.sim.recorder import EpisodeSpec, record_episode
+
+    if args.cmd == 'trackdata':
+        from p2r_ros.sim.trackdata import build_trackdata, plan_trackdata
+
+        scenes, episodes = plan_trackdata(args.out, scenes=args.scenes, episodes=args.episodes, seed=args.seed,
+                                          frames=args.frames, tasks=tuple(args.tasks))
+        results = build_trackdata(scenes, episodes, workers=args.workers)
+        errors = [r for r in results if 'error' in r]
+        for r in errors[:10]:
+            print(f'p2r-sim: {r["out"]}: {r["error"]}', file=sys.stderr)
+        print(f'p2r-sim: {len(results) - len(errors)} jobs done, {len(errors)} failed')
+        return 1 if len(errors) > len(results) // 10 else 0
 
     if args.cmd == 'multiview':
         from p2r_ros.sim.multiview import build_multiview, plan_multiview

@@ -2,6 +2,9 @@
 
     p2r-sim multiview --out .cache/train/mv                 # multi-view RGB-D bags (11 non-benchmark tasks)
     p2r-train descriptors --data .cache/train/mv --out p2r_ros/weights/descriptors.pt
+    p2r-sim trackdata --out .cache/train/tracks && p2r-sim trackdata --out .cache/train/tracks_val --scenes 60 \
+        --episodes 12 --seed 1
+    p2r-train tracker --data .cache/train/tracks --val .cache/train/tracks_val --out p2r_ros/weights/ptrack.pt
 
 ``descriptors`` trains the ``descriptors`` matcher's network (Dense Object Nets) on bags in which two or more
 calibrated RGB-D cameras film one scene at the same instants: ``<ns>/color/image_raw``, ``<ns>/depth/image_raw``,
@@ -52,7 +55,29 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument('--color-suffix', default='/color/image_raw')
     d.add_argument('--depth-suffix', default='/depth/image_raw')
     d.add_argument('--info-suffix', default='/color/camera_info')
+    t = sub.add_parser('tracker', help='train the ptrack point tracker on clips with true tracks (p2r-sim trackdata)')
+    t.add_argument('--data', nargs='+', required=True, help='folders of clips (.npz) made by p2r-sim trackdata')
+    t.add_argument('--val', nargs='*', default=[], help='folders of held-out clips: TAP-Vid figures in the report')
+    t.add_argument('--out', required=True, help='weights file to write (a JSON report is written beside it)')
+    t.add_argument('--iters', type=int, default=2000, help='training iterations (default 2000, as the shipped weights)')
+    t.add_argument('--batch', type=int, default=8, help='clips per iteration (default 8)')
+    t.add_argument('--targets', type=int, default=5, help='later frames per clip and iteration (default 5)')
+    t.add_argument('--points', type=int, default=64, help='points per clip and iteration (default 64)')
+    t.add_argument('--lr', type=float, default=2e-3, help='AdamW learning rate, cosine-decayed (default 2e-3)')
+    t.add_argument('--seed', type=int, default=0)
+    t.add_argument('--threads', type=int, default=0, help='torch CPU threads (default: torch\'s own choice)')
     args = parser.parse_args(argv)
+    if args.cmd == 'tracker':
+        from p2r_ros.train.tracker import train_from_clips
+
+        if args.iters < 1 or args.batch < 1 or args.targets < 1 or args.points < 1:
+            raise InputError('--iters, --batch, --targets and --points must be at least 1')
+        report = train_from_clips(args.data, args.out, val=args.val, iters=args.iters, batch=args.batch,
+                                  targets=args.targets, points=args.points, lr=args.lr, seed=args.seed,
+                                  threads=args.threads)
+        print(f'p2r-train: wrote {args.out} ({report["iters"]} iterations in {report["seconds"]} s; loss '
+              f'{report["loss"][0]} -> {report["loss"][-1]})')
+        return 0
     from p2r_ros.train.descriptors import train_from_bags
 
     if args.iters < 1 or args.batch < 1:

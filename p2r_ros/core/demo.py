@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import zipfile
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -281,7 +281,7 @@ def _demo_tracker(config: Any, *, max_agent_share: float = 0.25) -> Any:
         from p2r_ros.core.track import _make_lk
 
         return _make_lk(config, use_agent_mask=config.use_agent_mask, max_agent_share=max_agent_share)
-    return make_tracker(config)
+    return make_tracker(replace(config, agent_occlusion=bool(config.use_agent_mask)))
 
 
 def demo_has_depth(frames: Sequence[Frame], config: Any) -> bool:

@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from p2r_ros.core import cvthreads
-from p2r_ros.core.registry import make_backend
+from p2r_ros.core.registry import make_backend, names, register
 from p2r_ros.errors import InputError
 
 
@@ -294,37 +294,15 @@ def _make_sift(config: Any) -> PointMatcher:
     return SiftMatcher(upscale_below_px=config.sift_upscale_px)
 
 
-def _make_dinov2(config: Any) -> PointMatcher:
-    from p2r_ros.backends.dinov2 import DinoV2Matcher
-
-    return DinoV2Matcher.from_config(config)
+register('matcher', 'ncc', _make_ncc)
+register('matcher', 'sift', _make_sift)
 
 
-def _make_descriptors(config: Any) -> PointMatcher:
-    from p2r_ros.backends.descriptors import DescriptorMatcher
-
-    return DescriptorMatcher.from_config(config)
-
-
-def _make_lightglue(kind: str) -> Callable[[Any], PointMatcher]:
-    def factory(config: Any) -> PointMatcher:
-        from p2r_ros.backends.lightglue import LightGlueMatcher
-
-        return LightGlueMatcher(kind, device=config.device)
-
-    return factory
-
-
-MATCHER_FACTORIES: dict[str, Callable[[Any], PointMatcher]] = {
-    'ncc': _make_ncc,
-    'sift': _make_sift,
-    'dinov2': _make_dinov2,
-    'descriptors': _make_descriptors,
-    'aliked': _make_lightglue('aliked'),
-    'disk': _make_lightglue('disk'),
-}
+def matcher_names() -> tuple[str, ...]:
+    """Every registered matcher (the core's and the plugins')."""
+    return names('matcher')
 
 
 def make_matcher(config: Any) -> PointMatcher:
-    """A matcher named by ``config.matcher`` (see :data:`MATCHER_FACTORIES`)."""
-    return make_backend(MATCHER_FACTORIES, config.matcher, 'matcher', config)
+    """A matcher named by ``config.matcher`` (:func:`matcher_names`)."""
+    return make_backend('matcher', config.matcher, config)

@@ -10,14 +10,14 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
-from typing import Any, Callable, Protocol
+from typing import Any, Protocol
 
 import cv2
 import numpy as np
 
 from p2r_ros.core import kernels
 from p2r_ros.core.types import Frame
-from p2r_ros.core.registry import make_backend
+from p2r_ros.core.registry import make_backend, names, register
 from p2r_ros.errors import InputError
 
 
@@ -293,10 +293,21 @@ def _patches(image: np.ndarray, points: np.ndarray, size: int) -> np.ndarray:
     region = image[y0:y1, x0:x1]
     if region.ndim == 3:
         region = to_gray(region)
-    map_x = (pts[:, 0, None, None] - np.float32(x0) + gx).reshape(n * size, size)
-    map_y = (pts[:, 1, None, None] - np.float32(y0) + gy).reshape(n * size, size)
-    out = cv2.remap(region.astype(np.float32), map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return out.reshape(n, size, size)
+    region = region.astype(np.float32)
+    # OpenCV's remap takes maps of at most SHRT_MAX rows: a few thousand patches per call.
+    step = max(1, REMAP_MAX_ROWS // size)
+    out = np.empty((n, size, size), np.float32)
+    for i in range(0, n, step):
+        p = pts[i:i + step]
+        map_x = (p[:, 0, None, None] - np.float32(x0) + gx).reshape(len(p) * size, size)
+        map_y = (p[:, 1, None, None] - np.float32(y0) + gy).reshape(len(p) * size, size)
+        out[i:i + step] = cv2.remap(region, map_x, map_y, cv2.INTER_LINEAR,
+                                    borderMode=cv2.BORDER_REPLICATE).reshape(len(p), size, size)
+    return out
+
+
+#: The most rows one ``cv2.remap`` call takes (OpenCV's SHRT_MAX), less a margin.
+REMAP_MAX_ROWS = 32000
 
 
 def _centred(patches: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -315,21 +326,17 @@ def _make_lk(config: Any, **overrides: Any) -> PointTracker:
     return LucasKanadeTracker(**{**args, **overrides})
 
 
-def _make_cotracker(config: Any) -> PointTracker:
-    from p2r_ros.backends.cotracker import CoTrackerOnline
-
-    return CoTrackerOnline.from_config(config)
+register('tracker', 'lk', _make_lk)
 
 
-TRACKER_FACTORIES: dict[str, Callable[[Any], PointTracker]] = {
-    'lk': _make_lk,
-    'cotracker': _make_cotracker,
-}
+def tracker_names() -> tuple[str, ...]:
+    """Every registered tracker (the core's and the plugins')."""
+    return names('tracker')
 
 
 def make_tracker(config: Any) -> PointTracker:
-    """A new tracker named by ``config.tracker`` (see :data:`TRACKER_FACTORIES`)."""
-    return make_backend(TRACKER_FACTORIES, config.tracker, 'tracker', config)
+    """A new tracker named by ``config.tracker`` (:func:`tracker_names`)."""
+    return make_backend('tracker', config.tracker, config)
 
 
 def track_sequence(
