@@ -34,3 +34,7 @@ class BagError(P2RError):
 
 class BackendError(P2RError):
     """A tracker or matcher backend is unknown, or its model, weights or repository are missing."""
+
+
+class OutputError(P2RError):
+    """An output folder or file cannot be written (a file in the way, a read-only or full disk)."""

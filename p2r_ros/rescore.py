@@ -39,7 +39,7 @@ from typing import Any, Callable, Iterable, Iterator, Sequence
 import numpy as np
 
 from p2r_ros import __version__
-from p2r_ros.errors import P2RError
+from p2r_ros.errors import OutputError, P2RError
 from p2r_ros.io import atomic
 from p2r_ros.io.bag import CameraTopics
 from p2r_ros.io.sync import DEFAULT_TOLERANCE_S
@@ -229,14 +229,22 @@ def score_episode(job: RescoreJob) -> EpisodeResult:
             # Written aside and renamed into place: a bag in bags/ is complete, whenever the run is killed.
             dest = Path(job.write_bags) / job.episode
             partial = Path(job.write_bags) / '.partial' / job.episode
-            shutil.rmtree(partial, ignore_errors=True)
-            partial.parent.mkdir(parents=True, exist_ok=True)
-            write_reward_bag(job.path, partial, list(zip(out.stamps, out.rewards)), record.episode_return,
-                             copy=not job.sidecar)
-            shutil.rmtree(dest, ignore_errors=True)
-            dest.parent.mkdir(parents=True, exist_ok=True)
-            os.replace(partial, dest)
-            out.reward_bag = str(dest)
+            try:
+                shutil.rmtree(partial, ignore_errors=True)
+                partial.parent.mkdir(parents=True, exist_ok=True)
+                write_reward_bag(job.path, partial, list(zip(out.stamps, out.rewards)), record.episode_return,
+                                 copy=not job.sidecar)
+                shutil.rmtree(dest, ignore_errors=True)
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                os.replace(partial, dest)
+                out.reward_bag = str(dest)
+            except Exception as err:  # the episode is scored: keep it, and say why it has no reward bag
+                shutil.rmtree(partial, ignore_errors=True)
+                reason = str(err).strip().splitlines()[0] if str(err).strip() else 'no reason given'
+                hint = ('try --sidecar, which writes the reward topics alone' if not job.sidecar else
+                        'check the bag and the space left on the disk')
+                out.problems.append(f'bag {job.path}: scored, but no reward bag was written ({type(err).__name__}: '
+                                    f'{reason}); {hint}')
     except P2RError as err:
         out.error = str(err)
     out.seconds = time.monotonic() - t0
@@ -392,8 +400,9 @@ def write_match_plot(out: Path, result: EpisodeResult, demo_rgb: np.ndarray, dem
                        np.asarray(result.matched_points, np.float32), np.asarray(result.inliers, bool))
     with atomic.atomic_path(out / 'plots' / f'{_file_name(result.episode)}.png') as tmp:
         if not cv2.imwrite(str(tmp), img[..., ::-1]):
-            msg = f'could not write the match figure of {result.episode} into {out / "plots"}'
-            raise P2RError(msg)
+            msg = (f'could not write the match figure of {result.episode} into {out / "plots"} (is the disk full?); '
+                   f'{RESUME_HINT}')
+            raise OutputError(msg)
 
 
 def match_figure(demo_rgb: np.ndarray, demo_pts: np.ndarray, roll_rgb: np.ndarray, roll_pts: np.ndarray,
@@ -479,9 +488,28 @@ def reusable(out: Path, job: RescoreJob, key: str, *, plots: bool) -> EpisodeRes
         truncated=rec['truncated'], resumed=True)
 
 
+def check_out_dir(out: Path) -> None:
+    """Make ``out`` and check that files can be written in it, before any work; an :class:`OutputError` says
+    what is wrong (a file in the way, a read-only or full disk, no permission)."""
+    if out.exists() and not out.is_dir():
+        raise OutputError(f'--out {out} is a file, not a folder; give a folder (it is created if missing)')
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f'.p2r-write-check-{os.getpid()}'
+        probe.write_bytes(b'ok')
+        probe.unlink()
+    except OSError as err:
+        raise OutputError(f'cannot write into --out {out} ({err.strerror or err}); give a folder you can write '
+                          'to, on a disk with space') from None
+
+
 def _start_outputs(out: Path, *, resume: bool) -> int:
     """Clear what a run rewrites: the outputs of an earlier run, temporary files and partial reward bags a
-    killed run left, and (without ``resume``) the records. Returns the records removed."""
+    killed run left, and (without ``resume``) the records, plots and reward bags, so that the outputs are this
+    run's alone. Returns the records removed."""
+    if not resume:
+        for folder in ('plots', 'bags'):
+            shutil.rmtree(out / folder, ignore_errors=True)
     for name in FINAL_OUTPUTS:
         (out / name).unlink(missing_ok=True)
     for folder in (out, out / RECORDS, out / 'plots'):
@@ -510,7 +538,7 @@ def rescore(demo_path: str | Path, bags: Sequence[Path], out: Path, *, cfg: Any,
     from p2r_ros.core.demo import save_demo
     from p2r_ros.io.demo_source import load_demo
 
-    out.mkdir(parents=True, exist_ok=True)
+    check_out_dir(out)
     removed = _start_outputs(out, resume=resume)
     demo = load_demo(demo_path, cfg, topics, tolerance_s=tolerance_s)
     with atomic.atomic_path(out / 'demo.npz') as tmp:
@@ -534,6 +562,32 @@ def rescore(demo_path: str | Path, bags: Sequence[Path], out: Path, *, cfg: Any,
         else:
             scored[job.episode] = res
             on_result(res)
+    if resume:  # the outputs of episodes that are not in this run go
+        names = {_file_name(j.episode) for j in jobs}
+        for p in (out / 'plots').glob('*.png'):
+            if p.stem not in names and p.name != 'rewards.png':
+                p.unlink()
+        for p in (out / 'bags').iterdir() if (out / 'bags').is_dir() else ():
+            if p.name not in {j.episode for j in jobs} and p.name != '.partial':
+                shutil.rmtree(p, ignore_errors=True)
+    try:
+        return _score_and_write(out, demo, jobs, todo, scored, failed, notes, key, ray_address=ray_address,
+                                workers=workers, plots=plots, sidecar=sidecar, top_k=top_k, on_result=on_result)
+    except OSError as err:
+        shutil.rmtree(out / PARTIAL_BAGS, ignore_errors=True)
+        msg = f'writing the outputs into {out} failed ({err.strerror or err}); {RESUME_HINT}'
+        raise OutputError(msg) from None
+
+
+#: What to do after a run stopped on a full disk: the records written so far are complete.
+RESUME_HINT = 'free some space, then run the same command with --resume: the episodes recorded so far are kept'
+
+
+def _score_and_write(out: Path, demo: Any, jobs: Sequence[RescoreJob], todo: list[RescoreJob],
+                     scored: dict[str, EpisodeResult], failed: list[EpisodeResult], notes: list[str], key: str, *,
+                     ray_address: str | None, workers: int, plots: bool, sidecar: bool, top_k: int | None,
+                     on_result: Callable[[EpisodeResult], None]) -> RescoreRun:
+    """Score ``todo`` and write every output (the rest of :func:`rescore`)."""
     errors: dict[str, EpisodeResult] = {}
     for res in run_ray(todo, ray_address) if ray_address else run_local(todo, workers):
         on_result(res)
@@ -552,4 +606,5 @@ def rescore(demo_path: str | Path, bags: Sequence[Path], out: Path, *, cfg: Any,
                                                        for f in failed], indent=1))
     if plots and ranked:
         write_reward_curves(out, ranked)
+    shutil.rmtree(out / PARTIAL_BAGS, ignore_errors=True)  # every episode's bag is in place, or was not written
     return RescoreRun(ranked, failed, notes + ranking_notes)
