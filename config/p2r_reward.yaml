@@ -50,6 +50,9 @@
     descriptor_consensus: true
     cotracker_repo: ""
     cotracker_checkpoint: ""
+    ptrack_weights: ""
+    ptrack_motion: "lk"
+    ptrack_visible_threshold: 0.5
     # --- node only
     demo_path: ""
     demo_color_topic: "/camera/color/image_raw"
@@ -60,6 +63,7 @@
     sync_tolerance_s: 0.02
     sync_timeout_s: 0.5
     max_frame_age_s: 1.0
+    preload_cross_view_matcher: false
     start_timeout_s: 10.0
     max_image_pixels: 4000000
     frame_queue_size: 4

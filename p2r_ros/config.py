@@ -200,6 +200,9 @@ SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec('cotracker_checkpoint', '', 'Path to the CoTracker3 online checkpoint (scaled_online.pth).'),
     ParamSpec('ptrack_weights', '', 'Weights of the ptrack tracker (written by p2r-train tracker); empty takes '
               'the ones shipped with the package.'),
+    ParamSpec('ptrack_motion', 'lk', 'Where the ptrack tracker takes a visible point\'s position from: lk '
+              '(Lucas-Kanade\'s where it passes its forward-backward check and agrees with the network within 2 px, '
+              'the network\'s elsewhere; measured more precise) or net (the network\'s alone).', choices=('lk', 'net')),
     ParamSpec('ptrack_visible_threshold', 0.5, 'The ptrack tracker calls a point visible above this probability; '
               'a hidden point keeps its last visible position.', low=0.0, high=1.0),
 )
@@ -222,6 +225,10 @@ NODE_PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec('max_frame_age_s', 1.0, '~/start_episode starts on the newest frame when it arrived at most this '
               'long ago (and after the last episode ended); otherwise the episode is armed and starts on the '
               'next frame.', low=0.01, high=3600.0, unit='s', applies=NOW),
+    ParamSpec('preload_cross_view_matcher', False, 'Build cross_view_matcher (torch and its weights, about 300 MB) '
+              'while the demo loads, so that the first episode on another camera starts at its usual speed. Off, it '
+              'is built when an episode first needs it (that start takes a few seconds longer), and a node whose '
+              'camera is the demo\'s never loads it.'),
     ParamSpec('start_timeout_s', 10.0, 'How long an armed episode waits for a frame it can start on before it is '
               'cancelled.', low=0.1, high=3600.0, unit='s', applies=NOW),
     ParamSpec('max_image_pixels', 4_000_000, 'Images (colour, depth, mask) of more pixels than this are refused '

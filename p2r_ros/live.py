@@ -619,7 +619,8 @@ class LivePipeline:
         try:
             demo = load_demo(Path(path), cfg, topics, tolerance_s=tolerance_s)
             scorer = self._scorer_factory(demo, cfg)
-            scorer.warm_up()  # the first episode start then matches at its usual speed
+            # The first episode start then matches at its usual speed (on another camera too, where asked).
+            scorer.warm_up(cross_view=bool(self.values['preload_cross_view_matcher']))
         except Exception as err:  # P2RError: the demo's fault; anything else a bug, but never a stuck 'loading'
             why = str(err) if isinstance(err, P2RError) else f'unexpected error ({type(err).__name__}: {err})'
             with self._lock:

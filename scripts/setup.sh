@@ -41,4 +41,14 @@ if [ "$want_test" = 1 ]; then
   python -m pip install -q -r requirements-test.txt
 fi
 python -m pip install -q --no-deps -e .
+# Make the venv an ament prefix for this package too, as colcon's install space is: `ros2 run p2r_ros reward_node`
+# finds it through AMENT_PREFIX_PATH (scripts/ros_env.sh) in share/ament_index and runs lib/p2r_ros/<executable>.
+mkdir -p .venv/share/ament_index/resource_index/packages .venv/share/p2r_ros/config .venv/lib/p2r_ros
+: > .venv/share/ament_index/resource_index/packages/p2r_ros
+cp package.xml .venv/share/p2r_ros/
+cp config/*.yaml .venv/share/p2r_ros/config/
+for exe in reward_node p2r-demo p2r-rescore p2r-play p2r-sim p2r-bench p2r-train; do
+  printf '#!/bin/sh\nexec "%s/.venv/bin/%s" "$@"\n' "$(pwd)" "$exe" > ".venv/lib/p2r_ros/$exe"
+  chmod +x ".venv/lib/p2r_ros/$exe"
+done
 echo "p2r_ros is set up in $(pwd)/.venv"

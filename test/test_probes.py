@@ -145,3 +145,23 @@ def test_r10_reward_node_help_and_unknown_arguments_exit_before_ros(args, rc):
         assert '--ros-args' in out
     else:
         assert 'unrecognized arguments: --bogus' in out
+
+
+def test_r16_ros2_run_finds_the_package_after_the_pip_set_up():
+    """What `ros2 run p2r_ros reward_node` resolves: the package's prefix through AMENT_PREFIX_PATH (scripts/ros_env.sh
+    puts the venv there), and an executable in its lib/p2r_ros/ (scripts/setup.sh writes them)."""
+    from ament_index_python.packages import get_package_prefix
+
+    prefix = Path(get_package_prefix('p2r_ros'))
+    exe = prefix / 'lib' / 'p2r_ros' / 'reward_node'
+    assert exe.is_file() and os.access(exe, os.X_OK)
+    proc = subprocess.run([str(exe), '--help'], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0 and 'usage: reward_node' in proc.stdout
+
+
+def test_r14_the_documented_venv_start_line_listens_where_the_bundled_bags_publish():
+    text = (Path(__file__).resolve().parents[1] / 'msg_docs' / 'README.md').read_text()
+    block = text[text.index('# pip venv'):text.index('```', text.index('# pip venv'))]
+    for remap in ('color/image_raw:=/camera/color/image_raw', 'depth/image_raw:=/camera/depth/image_raw',
+                  'color/camera_info:=/camera/color/camera_info'):
+        assert remap in block, block

@@ -37,6 +37,8 @@ FORMAT = 'p2r-ptrack-1'
 #: Feature strides and the correlation window radius at each (cells).
 STRIDES = (2, 4, 8)
 RADII = (3, 3, 4)
+#: From this many points on, a step correlates the templates with whole feature maps (measured faster).
+DENSE_FROM_POINTS = 256
 DEFAULT_ARCH = {'widths': [32, 64, 96], 'dims': [32, 48, 64], 'hidden': 384}
 
 
@@ -119,7 +121,7 @@ def build_net(arch: dict[str, Any] | None = None) -> Any:
             return [self.sample(f, pts[:, :, None], s)[:, :, 0] for f, s in zip(feats, STRIDES)]
 
         def refine(self, feats: list[Any], q0: list[Any], qt: list[Any], centre: Any, extra: Any,
-                   dense: bool = False) -> tuple[Any, Any]:
+                   dense: bool = False, extra_passes: int = 0) -> tuple[Any, Any]:
             """Two passes from ``centre (B, N, 2)``: ``[(B, N, 2) positions]`` and ``[(B, N) visibility logits]``.
 
             ``dense``: correlate the templates with the whole maps once, then sample the correlation (the same
@@ -132,7 +134,7 @@ def build_net(arch: dict[str, Any] | None = None) -> Any:
             positions, logits = [], []
             c = centre
             B, N = c.shape[:2]
-            for head in self.heads:
+            for head in [*self.heads, *[self.heads[-1]] * extra_passes]:
                 parts, stats = [], []
                 for lvl, (f, s, r) in enumerate(zip(feats, STRIDES, RADII)):
                     off = getattr(self, f'off{r}') * s  # (K, 2) px
@@ -221,7 +223,9 @@ class PtrackTracker:
     latency_frames = 0
 
     def __init__(self, net: Any, header: dict[str, Any], *, visible_threshold: float = 0.5,
-                 use_agent_mask: bool = False, agent_mask_dilate_px: int = 2, threads: int = 0) -> None:
+                 use_agent_mask: bool = False, agent_mask_dilate_px: int = 2, threads: int = 0,
+                 extra_passes: int = 0, motion: str = 'lk', lk_window_px: int = 9, lk_levels: int = 2,
+                 lk_fb_threshold_px: float = 1.0, agree_px: float = 2.0) -> None:
         self.torch = _torch()
         self.net = net
         self.max_side = int(header.get('max_side_px') or 256)
@@ -229,6 +233,14 @@ class PtrackTracker:
         self.use_agent_mask = bool(use_agent_mask)
         self.mask_dilate = int(agent_mask_dilate_px)
         self.threads = int(threads)
+        #: More refinement passes than trained (the last head again), each around the previous estimate.
+        self.extra_passes = int(extra_passes)
+        #: Where a visible point's position comes from: 'lk' (Lucas-Kanade's, where it passes its forward-backward
+        #: check and agrees with the network within ``agree_px``; the network's elsewhere) or 'net' (the network's).
+        self.motion = motion
+        self.lk = (int(lk_window_px), int(lk_levels), float(lk_fb_threshold_px))
+        self.agree_px = float(agree_px)
+        self._gray: np.ndarray | None = None
         self._size: tuple[int, int] | None = None
         self._work: tuple[int, int] | None = None
         self._scale = np.ones(2, np.float32)
@@ -242,6 +254,9 @@ class PtrackTracker:
         path = getattr(config, 'ptrack_weights', '') or DEFAULT_WEIGHTS
         net, header = cached_net(path)
         args = {'visible_threshold': getattr(config, 'ptrack_visible_threshold', 0.5),
+                'motion': getattr(config, 'ptrack_motion', 'lk'),
+                'lk_window_px': int(getattr(config, 'lk_window_px', 9)), 'lk_levels': int(getattr(config, 'lk_levels', 2)),
+                'lk_fb_threshold_px': float(getattr(config, 'lk_fb_threshold_px', 1.0)),
                 'use_agent_mask': bool(getattr(config, 'agent_occlusion', False)),
                 'agent_mask_dilate_px': int(getattr(config, 'agent_mask_dilate_px', 2))}
         return cls(net, header, **{**args, **overrides})
@@ -269,6 +284,32 @@ class PtrackTracker:
             self._q0 = self.net.query(feats, torch.from_numpy(self._pos)[None])
         self._qt = [q.clone() for q in self._q0]
         self._hidden_for = np.zeros(len(pts), np.float32)
+        self._gray = self._to_gray(frame.rgb)
+
+    def _to_gray(self, rgb: np.ndarray) -> np.ndarray | None:
+        if self.motion != 'lk':
+            return None
+        import cv2
+
+        h, w = self._work
+        img = rgb if rgb.shape[:2] == (h, w) else cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+        return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+
+    def _lucas_kanade(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Lucas-Kanade with its forward-backward check from the last positions: ``(n, 2)`` work px and ``(n,)`` ok."""
+        import cv2
+
+        win, levels, fb = self.lk
+        prev = self._pos.reshape(-1, 1, 2).astype(np.float32)
+        crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(self._gray, gray, prev, None, winSize=(win, win), maxLevel=levels,
+                                              criteria=crit)
+        p0, st2, _ = cv2.calcOpticalFlowPyrLK(gray, self._gray, p1, None, winSize=(win, win), maxLevel=levels,
+                                              criteria=crit)
+        p1, p0 = p1.reshape(-1, 2), p0.reshape(-1, 2)
+        ok = (st1.ravel() > 0) & (st2.ravel() > 0) & (np.linalg.norm(p0 - self._pos, axis=1) < fb)
+        ok &= np.isfinite(p1).all(1)
+        return p1, ok
 
     def correct(self, which: np.ndarray, points: np.ndarray) -> None:
         """Move the points ``which`` to ``points`` ``(k, 2)`` pixels of the frame last stepped into."""
@@ -291,18 +332,28 @@ class PtrackTracker:
         prev_threads = torch.get_num_threads()
         if self.threads:
             torch.set_num_threads(self.threads)
+        gray = self._to_gray(frame.rgb)
+        lk_pos, lk_ok = self._lucas_kanade(gray) if gray is not None else (self._pos, np.zeros(n, bool))
         try:
             feats = self._features(frame.rgb)
             with torch.inference_mode():
-                centre = torch.from_numpy(self._pos)[None]
+                # The search starts where Lucas-Kanade puts the point (where it is sure), else at its last position.
+                centre = torch.from_numpy(np.where(lk_ok[:, None], lk_pos, self._pos).astype(np.float32))[None]
                 extra = torch.from_numpy(np.stack([np.minimum(self._hidden_for, 20.0) / 20.0,
                                                    np.ones(n, np.float32)], 1))[None]
-                positions, logits = self.net.refine(feats, self._q0, self._qt, centre, extra)
+                # Many points: correlate with the whole maps once (the same figures, less work per point).
+                positions, logits = self.net.refine(feats, self._q0, self._qt, centre, extra,
+                                                    dense=n >= DENSE_FROM_POINTS, extra_passes=self.extra_passes)
                 pos = positions[-1][0].numpy()
                 prob = torch.sigmoid(logits[-1][0]).numpy()
         finally:
             if self.threads:
                 torch.set_num_threads(prev_threads)
+        if gray is not None:
+            # Lucas-Kanade is the more precise where it holds and the network sees the point where it does.
+            agree = lk_ok & (np.linalg.norm(pos - lk_pos, axis=1) <= self.agree_px)
+            pos = np.where(agree[:, None], lk_pos, pos)
+            self._gray = gray
         hw = np.array([self._work[1] - 1, self._work[0] - 1], np.float32)
         inside = np.isfinite(pos).all(1) & (pos >= 0).all(1) & (pos <= hw).all(1)
         visible = (prob > self.threshold) & inside

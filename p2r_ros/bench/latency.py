@@ -236,9 +236,28 @@ def measure(subject: str, bench: Bench, demo_npz: Path, rates: tuple[int, ...], 
         if starts:
             out['episode_start_ms_median'] = float(np.nanmedian(starts))
     finally:
-        proc.terminate()
-        proc.wait(timeout=10)
+        out['stop'] = stop_process(proc)
     return out
+
+
+def stop_process(proc: subprocess.Popen, grace_s: float = 10.0) -> str:
+    """End a child the bench started: SIGINT (the node ends its episode), then SIGKILL if it has not exited within
+    ``grace_s``. Never raises, so a child that hangs costs no figure already measured; says how it ended."""
+    import signal
+
+    if proc.poll() is not None:
+        return f'exited by itself ({proc.returncode})'
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(timeout=grace_s)
+        return 'SIGINT'
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        try:
+            proc.wait(timeout=grace_s)
+        except subprocess.TimeoutExpired:
+            return 'SIGKILL sent; it had not exited'
+        return f'SIGKILL (no exit {grace_s:g} s after SIGINT)'
 
 
 def run(cache: Path, *, rates: tuple[int, ...] = RATES, seconds: float = 4.0,

@@ -18,7 +18,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from p2r_ros.bench.latency import Bench, _latency, ensure_frames, node_command, start_on_fresh_frame
+from p2r_ros.bench.latency import Bench, _latency, ensure_frames, node_command, start_on_fresh_frame, stop_process
 from p2r_ros.errors import P2RError
 
 #: The node's parameters in the soak: 3-D points, so that depth is paired and lifted every frame.
@@ -95,8 +95,7 @@ def run(cache: Path, *, seconds: float, rate: float = 30.0, interval_s: float = 
             time.sleep(0.05)
         out['final'] = _final(bench, stamps, out['samples'], end.message, returns, diag)
     finally:
-        proc.terminate()
-        proc.wait(timeout=20)
+        out['stop'] = stop_process(proc, grace_s=20.0)
         bench.close()
     f = out['final']
     log(f"final: {f['frames_sent']} frames sent, {f['rewards_received']} rewards received ({f['missing']} missing); "
