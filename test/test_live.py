@@ -371,7 +371,7 @@ def test_same_values_and_bad_values(rig):
         assert rig.p.apply({name: value}) == []
     assert 'must be an integer' in rig.p.check({'grid_size': 'abc'})
     assert 'must be <= 100' in rig.p.check({'grid_size': 1000})
-    assert 'must be one of lk, cotracker' in rig.p.check({'tracker': 'bogus'})
+    assert 'must be one of lk, cotracker, ptrack' in rig.p.check({'tracker': 'bogus'})
     assert rig.p.check({'use_sim_time': True}) == ''  # not ours: left to rclpy
 
 

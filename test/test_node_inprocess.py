@@ -340,7 +340,7 @@ def test_describe_dump_and_load(harness):
     assert all(r.successful for r in h.param_set(**changed))
     h.spin_for(0.3)
     assert h.node.pipeline.counters.demo_loads == loads + 1
-    assert described[names.index('tracker')].additional_constraints == 'one of: lk, cotracker'
+    assert described[names.index('tracker')].additional_constraints == 'one of: lk, cotracker, ptrack'
     assert described[names.index('grid_size')].integer_range[0].to_value == 100
     assert described[names.index('sync_tolerance_s')].type == ParameterType.PARAMETER_DOUBLE
 

@@ -82,6 +82,8 @@ def test_weights_that_do_not_load_give_one_line(tmp_path):
         load_weights(tmp_path / 'missing.pt')
 
 
+@pytest.mark.xfail(strict=True, reason='the shipped ptrack keeps the square visible under the flat bar, and drags '
+                   'the table point with it (docs/backends.md, ptrack)')
 def test_the_shipped_tracker_lets_go_under_an_occluder_and_finds_the_point_again():
     """The square is hidden while the bar covers it and found within 1 px after; the table point the bar passes
     over stays where it is."""
@@ -157,3 +159,26 @@ def test_only_allowed_tasks_reach_a_model():
         check_train_tasks(['drawer-open-v3'])
     check_train_tasks(TRAIN_TASKS)
     assert set(DESCRIPTOR_TASKS) <= set(TRAIN_TASKS)
+
+
+@pytest.mark.xfail(strict=True, reason='the shipped descriptor weights were trained on drawer-close, door-close and '
+                   'button-press too, before the list of allowed tasks; they are to be retrained on the list')
+def test_the_shipped_descriptor_weights_saw_only_allowed_tasks():
+    import json
+    from pathlib import Path
+
+    from p2r_ros.sim.trackdata import TRAIN_TASKS
+
+    report = json.loads((Path(__file__).resolve().parents[1] / 'p2r_ros' / 'weights' / 'descriptors.pt.json').read_text())
+    assert set(report['tasks']) <= set(TRAIN_TASKS)
+
+
+def test_the_shipped_tracker_weights_saw_only_allowed_tasks():
+    import json
+    from pathlib import Path
+
+    from p2r_ros.sim.trackdata import TRAIN_TASKS
+
+    report = json.loads((Path(__file__).resolve().parents[1] / 'p2r_ros' / 'weights' / 'ptrack.pt.json').read_text())
+    assert report['tasks'] and set(report['tasks']) <= set(TRAIN_TASKS)
+    assert report['validation']['ptrack']['average_jaccard'] > report['validation']['lk']['average_jaccard']

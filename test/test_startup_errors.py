@@ -18,7 +18,7 @@ from p2r_ros.cli.sim import main as sim_main
 
 @pytest.mark.slow
 @pytest.mark.parametrize('param,says', [
-    ('tracker:=bogus', "parameter 'tracker' must be one of lk, cotracker; got 'bogus'"),
+    ('tracker:=bogus', "parameter 'tracker' must be one of lk, cotracker, ptrack; got 'bogus'"),
     ('grid_size:=1000', 'Parameter grid_size out of range. Min: 2, Max: 100, value: 1000'),
     ('grid_size:=abc', "Trying to set parameter 'grid_size' to 'abc' of type 'STRING', expecting type 'INTEGER'"),
     ('sync_timeout_s:=-1.0', 'Parameter sync_timeout_s out of range'),

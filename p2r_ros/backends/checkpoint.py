@@ -8,10 +8,11 @@ from typing import Any
 from p2r_ros.errors import BackendError
 
 
-def read_checkpoint(path: str | Path, *, what: str, fmt: str, hint: str) -> dict[str, Any]:
+def read_checkpoint(path: str | Path, *, what: str, kind: str, fmt: str, hint: str) -> dict[str, Any]:
     """The dict in a torch weights file of format ``fmt`` (read with ``weights_only=True``, so no code runs).
 
-    Every failure is one :class:`BackendError` line naming ``what`` and ``path`` and ending with ``hint``;
+    Every failure is one :class:`BackendError` line naming ``what`` (``kind`` for a file of another format) and
+    ``path`` and ending with ``hint``;
     torch's own message (which suggests an unsafe way to load the file) is not passed on.
     """
     import torch
@@ -25,5 +26,5 @@ def read_checkpoint(path: str | Path, *, what: str, fmt: str, hint: str) -> dict
         msg = f'{what} {path} are unreadable: not a weights file written by p2r-train, or damaged ({type(err).__name__}); {hint}'
         raise BackendError(msg) from None
     if not isinstance(blob, dict) or blob.get('format') != fmt:
-        raise BackendError(f'{path} is not a p2r {what} file (format {fmt}); {hint}')
+        raise BackendError(f'{path} is not a p2r {kind} file (format {fmt}); {hint}')
     return blob

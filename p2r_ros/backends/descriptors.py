@@ -101,7 +101,7 @@ def load_weights(path: str | Path) -> tuple[Any, dict[str, Any]]:
     _torch()
     path = Path(path)
     hint = 'train them with p2r-train descriptors, or set descriptors_weights to a file it wrote'
-    blob = read_checkpoint(path, what='descriptor weights', fmt=FORMAT, hint=hint)
+    blob = read_checkpoint(path, what='descriptor weights', kind='descriptors', fmt=FORMAT, hint=hint)
     net = build_net(int(blob['dim']), tuple(int(w) for w in blob['widths']))
     try:
         net.load_state_dict(blob['state_dict'], strict=True)

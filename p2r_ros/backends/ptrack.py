@@ -186,7 +186,7 @@ def load_weights(path: str | Path) -> tuple[Any, dict[str, Any]]:
     Every failure is one :class:`BackendError` line that names the file and what to do."""
     _torch()
     hint = 'train them with p2r-train tracker, or set ptrack_weights to a file it wrote'
-    blob = read_checkpoint(path, what='ptrack weights', fmt=FORMAT, hint=hint)
+    blob = read_checkpoint(path, what='ptrack weights', kind='ptrack weights', fmt=FORMAT, hint=hint)
     net = build_net(blob.get('arch'))
     try:
         net.load_state_dict(blob['state_dict'], strict=True)
@@ -225,7 +225,7 @@ class PtrackTracker:
     def __init__(self, net: Any, header: dict[str, Any], *, visible_threshold: float = 0.5,
                  use_agent_mask: bool = False, agent_mask_dilate_px: int = 2, threads: int = 0,
                  extra_passes: int = 0, motion: str = 'lk', lk_window_px: int = 9, lk_levels: int = 2,
-                 lk_fb_threshold_px: float = 1.0, agree_px: float = 2.0) -> None:
+                 lk_fb_threshold_px: float = 1.0, agree_px: float = 2.0, update_template: bool = False) -> None:
         self.torch = _torch()
         self.net = net
         self.max_side = int(header.get('max_side_px') or 256)
@@ -235,6 +235,8 @@ class PtrackTracker:
         self.threads = int(threads)
         #: More refinement passes than trained (the last head again), each around the previous estimate.
         self.extra_passes = int(extra_passes)
+        #: Whether the second template follows the point's look (else it stays the query frame's).
+        self.update_template = bool(update_template)
         #: Where a visible point's position comes from: 'lk' (Lucas-Kanade's, where it passes its forward-backward
         #: check and agrees with the network within ``agree_px``; the network's elsewhere) or 'net' (the network's).
         self.motion = motion
@@ -361,7 +363,7 @@ class PtrackTracker:
             mask = dilate_mask(frame.agent_mask, self.mask_dilate)
             visible &= ~mask_at(mask, pos / self._scale)
         new = np.where(visible[:, None], pos, self._pos).astype(np.float32)
-        if visible.any():
+        if visible.any() and self.update_template:
             # The template follows the point where it is seen well (a turning face changes its look).
             sure = np.flatnonzero(visible & (prob > 0.8))
             if len(sure):

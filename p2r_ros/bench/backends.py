@@ -95,6 +95,12 @@ def run(bag: Path) -> dict[str, Any]:
             row['dinov2_vits14_match_ms'] = float('nan')
             out['dinov2_note'] = str(err)
         try:
+            for pts in (64, 1024):
+                row[f'ptrack_step_ms_{pts}_points'] = time_tracker(frames, pts, tracker='ptrack')
+        except Exception as err:  # torch not installed, or no weights
+            row['ptrack_step_ms_64_points'] = row['ptrack_step_ms_1024_points'] = float('nan')
+            out['ptrack_note'] = str(err)
+        try:
             row['descriptors_match_ms'] = time_matcher(frames, n, repeats=3, matcher='descriptors')
         except Exception as err:  # torch not installed
             row['descriptors_match_ms'] = float('nan')

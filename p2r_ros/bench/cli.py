@@ -18,6 +18,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import Any, Callable
 
 from p2r_ros.cli.common import ArgumentParser, add_config_flags, cli_errors, configs_from, parse_overrides
 from p2r_ros.config import scorer_config
@@ -63,6 +64,28 @@ def _link_rollouts(source: Path, out: Path) -> None:
         if not link.exists():
             link.parent.mkdir(parents=True, exist_ok=True)
             link.symlink_to(os.path.relpath(bag, link.parent), target_is_directory=True)
+
+
+def _per_tier(args: argparse.Namespace, what: str, evaluate: Callable[[Path], dict[str, Any]],
+              table: Callable[[dict[str, Any], str], str]) -> int:
+    """Evaluate each tier's dataset (or ``--data`` itself with ``--quick``), print its tables, write ``--json`` and
+    ``--markdown``; 2 when a dataset is missing."""
+    sets = {'': Path(args.data)} if args.quick else {k: Path(args.data) / f'tier{k}' for k in args.tiers}
+    results, tables = {}, []
+    for key, d in sets.items():
+        if not d.is_dir():
+            print(f'p2r-bench: {d} is missing; record it with `p2r-bench quality --tiers {key} --generate`',
+                  file=sys.stderr)
+            return 2
+        print(f'{what}: evaluating {d}', flush=True)
+        results[key or str(d)] = res = evaluate(d)
+        tables.append(table(res, f'tier {key}' if key else str(d)))
+        print(tables[-1], flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=1))
+    if args.markdown:
+        Path(args.markdown).write_text('\n'.join(tables))
+    return 0
 
 
 @cli_errors('p2r-bench')
@@ -195,24 +218,9 @@ def main(argv: list[str] | None = None) -> int:
 
         overrides = parse_overrides(args.overrides)
         scorer_config(overrides)
-        sets = {'': Path(args.data)} if args.quick else {k: Path(args.data) / f'tier{k}' for k in args.tiers}
-        results, tables = {}, []
-        for key, d in sets.items():
-            if not d.is_dir():
-                print(f'p2r-bench: {d} is missing; record it with `p2r-bench quality --tiers {key} --generate`',
-                      file=sys.stderr)
-                return 2
-            print(f'points: evaluating {d}', flush=True)
-            results[key or str(d)] = res = points.evaluate_tier(
-                d, workers=args.workers, tasks=args.tasks, max_demos=args.demos, max_rollouts=args.rollouts,
-                overrides=overrides)
-            tables.append(points.format_table(points.summarize(res), f'tier {key}' if key else str(d)))
-            print(tables[-1], flush=True)
-        if args.json:
-            Path(args.json).write_text(json.dumps(results, indent=1))
-        if args.markdown:
-            Path(args.markdown).write_text('\n'.join(tables))
-        return 0
+        return _per_tier(args, 'points', lambda d: points.evaluate_tier(
+            d, workers=args.workers, tasks=args.tasks, max_demos=args.demos, max_rollouts=args.rollouts,
+            overrides=overrides), lambda res, title: points.format_table(points.summarize(res), title))
     if args.cmd == 'gap':
         from p2r_ros.bench import gap
 
@@ -222,24 +230,9 @@ def main(argv: list[str] | None = None) -> int:
         unknown = [v for v in variants if v not in gap.VARIANTS]
         if unknown:
             raise P2RError(f'unknown variant(s) {", ".join(unknown)}; choose from {", ".join(gap.VARIANTS)}')
-        sets = {'': Path(args.data)} if args.quick else {k: Path(args.data) / f'tier{k}' for k in args.tiers}
-        results, tables = {}, []
-        for key, d in sets.items():
-            if not d.is_dir():
-                print(f'p2r-bench: {d} is missing; record it with `p2r-bench quality --tiers {key} --generate`',
-                      file=sys.stderr)
-                return 2
-            print(f'gap: evaluating {d}', flush=True)
-            results[key or str(d)] = res = gap.evaluate_tier(
-                d, workers=args.workers, tasks=args.tasks, max_demos=args.demos, max_rollouts=args.rollouts,
-                overrides=overrides, variants=variants)
-            tables.append(gap.format_table(gap.summarize(res), f'tier {key}' if key else str(d)))
-            print(tables[-1], flush=True)
-        if args.json:
-            Path(args.json).write_text(json.dumps(results, indent=1))
-        if args.markdown:
-            Path(args.markdown).write_text('\n'.join(tables))
-        return 0
+        return _per_tier(args, 'gap', lambda d: gap.evaluate_tier(
+            d, workers=args.workers, tasks=args.tasks, max_demos=args.demos, max_rollouts=args.rollouts,
+            overrides=overrides, variants=variants), lambda res, title: gap.format_table(gap.summarize(res), title))
     if args.cmd == 'backends':
         from p2r_ros.bench.backends import run as run_bk
 

@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     mv = sub.add_parser('multiview', help='record scenes filmed by several calibrated RGB-D cameras at once '
                         '(training data of the descriptors matcher)')
     mv.add_argument('--tasks', nargs='+', default=list(TRAIN_TASKS),
-                    help='Meta-World tasks (default: eleven that are not the benchmark\'s six)')
+                    help='Meta-World tasks (default: eleven of the tasks allowed to reach a model)')
     mv.add_argument('--episodes', type=int, default=3, help='episodes per task (default 3)')
     mv.add_argument('--cameras', nargs='+', default=list(FIXED_CAMERAS), help='fixed MuJoCo cameras to film with')
     mv.add_argument('--jitter-m', type=float, default=0.08, help='each camera moved by up to this, per episode (m)')
@@ -112,6 +112,9 @@ def main(argv: list[str] | None = None) -> int:
         from p2r_ros.sim.multiview import build_multiview, plan_multiview
 
         _check_tasks(args.tasks)
+        from p2r_ros.sim.trackdata import check_train_tasks
+
+        check_train_tasks(args.tasks)  # multi-view bags train the descriptors: only the allowed tasks
         if len(args.cameras) < 2:
             raise P2RError('--cameras needs at least two cameras')
         specs = plan_multiview(args.tasks, args.episodes, args.out, seed=args.seed, cameras=tuple(args.cameras),

@@ -26,8 +26,9 @@ from p2r_ros.sim.recorder import Camera, _make_env, _tf_message, camera_info_msg
 
 #: Meta-World's cameras that stand still in the world (``behindGripper`` and ``gripperPOV`` ride the arm).
 FIXED_CAMERAS = ('corner', 'corner2', 'corner3', 'corner4', 'topview')
-#: Meta-World tasks for training descriptors: none of the benchmark's six (:data:`p2r_ros.sim.dataset.DEFAULT_TASKS`).
-TRAIN_TASKS = ('drawer-close-v3', 'door-close-v3', 'window-close-v3', 'faucet-close-v3', 'button-press-v3',
+#: Meta-World tasks for training descriptors: eleven of the tasks allowed to reach a model
+#: (:data:`p2r_ros.sim.trackdata.TRAIN_TASKS`; none of the benchmark's six, nor of the held-out tasks).
+TRAIN_TASKS = ('door-lock-v3', 'door-unlock-v3', 'window-close-v3', 'faucet-close-v3', 'handle-press-side-v3',
                'plate-slide-back-v3', 'coffee-button-v3', 'handle-press-v3', 'lever-pull-v3', 'push-v3',
                'dial-turn-v3')
 

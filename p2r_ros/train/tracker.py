@@ -266,6 +266,8 @@ def train_from_clips(data: Sequence[str | Path], out: str | Path, *, val: Sequen
     net, report = train(clips, log=log, checkpoint=str(out) + '.partial', **kwargs)
     Path(str(out) + '.partial').unlink(missing_ok=True)
     report['data'] = [str(d) for d in data]
+    # The Meta-World tasks the clips came from (their names say it: mw_<seed>_<i>_<task>_<clip>.npz).
+    report['tasks'] = sorted({p.stem.split('_')[3] for p in paths if p.stem.startswith('mw_') and p.stem.count('_') >= 4})
     header = {'arch': report['settings']['arch'], 'max_side_px': 256}
     save_weights(net, out, arch=header['arch'], max_side_px=header['max_side_px'],
                  info={k: report[k] for k in ('iters', 'seconds', 'clips', 'clip_kinds')})
