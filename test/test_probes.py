@@ -165,3 +165,33 @@ def test_r14_the_documented_venv_start_line_listens_where_the_bundled_bags_publi
     for remap in ('color/image_raw:=/camera/color/image_raw', 'depth/image_raw:=/camera/depth/image_raw',
                   'color/camera_info:=/camera/color/camera_info'):
         assert remap in block, block
+
+
+@pytest.mark.slow
+def test_r13_the_figures_the_docs_show_are_a_run_s(tmp_path):
+    """msg_docs' session (the node on bags/drawer-open-v3/rollout_000 against demo_00 with config/p2r_reward.yaml)
+    shows a start answer, a first reward and a return: they are what the rescorer gives for the same frames
+    (the same rewards as live, by construction; test_node_e2e checks live against offline)."""
+    import re
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / 'out'
+    task = BAGS / 'drawer-open-v3'
+    assert rescore_main(['--demo', str(task / 'demo_00'), '--out', str(out), str(task / 'rollout_000'),
+                         '--config', str(root / 'config' / 'p2r_reward.yaml'), '--no-plots']) == 0
+    rewards = [float(r['reward']) for r in _rows(out / 'rewards.csv')]
+    summary = _rows(out / 'summary.csv')[0]
+    import json as _json
+
+    record = _json.loads(next((out / 'records').glob('*.json')).read_text())
+    for doc in ('msg_docs/README.md', 'msg_docs/services.md'):
+        text = (root / doc).read_text()
+        for ret, frames in re.findall(r'episode return (-?\d+\.\d+) over (\d+) frames', text):
+            assert float(ret) == pytest.approx(float(summary['return']), abs=5e-7), doc
+            assert int(frames) == len(rewards), doc
+        for kept, total in re.findall(r'(\d+)/(\d+) points matched', text):
+            assert int(total) == record['points'], (doc, record['points'])
+    text = (root / 'msg_docs' / 'README.md').read_text()
+    shown = [float(x) for x in re.findall(r'^data: (-?\d+\.\d+)', text, re.M)]
+    assert shown[0] == pytest.approx(rewards[0], abs=1e-5)  # the first reward (a Float32)
+    assert shown[-1] == pytest.approx(float(summary['return']), abs=1e-5)  # the latched return
