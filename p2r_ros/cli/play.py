@@ -39,6 +39,10 @@ def has_message_class(msgtype: str) -> bool:
     return True
 
 
+#: After the first subscriber is matched, how long to wait for the others before playing (s).
+SETTLE_S = 0.5
+
+
 @cli_errors('p2r-play')
 def main(argv: list[str] | None = None) -> int:
     parser = ArgumentParser(prog='p2r-play', description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -48,7 +52,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--map', action='append', default=[], metavar='FROM:=TO',
                         help='publish topic FROM under the name TO (repeatable)')
     parser.add_argument('--wait-subscribers', type=float, default=5.0, metavar='S',
-                        help='wait up to S seconds for a subscriber on every sensor_msgs topic outside /sim/ before playing')
+                        help='wait up to S seconds for subscribers before playing: on every sensor_msgs topic outside /sim/, or '
+                             f'{SETTLE_S:g} s past the first one matched (default 5)')
     parser.add_argument('--hold-first', type=float, default=0.0, metavar='S',
                         help='after the first frame (all messages of its stamp), pause S seconds')
     parser.add_argument('--start-delay', type=float, default=0.0, metavar='S',
@@ -139,8 +144,15 @@ def _play(reader: Any, conns: list[Any], args: argparse.Namespace, mapping: dict
                       and not c.topic.startswith('/sim/')]
         if pose is not None:
             image_pubs.append(pose_pub)  # the pose reaches the node before the first frame
+        # Wait until some subscriber is there (the colour one, usually), then a moment more for the others of the
+        # same node to be matched; topics nobody subscribes (depth and mask for a 2-D node) are not waited for.
         deadline = time.monotonic() + args.wait_subscribers
+        settled: float | None = None
         while time.monotonic() < deadline and not all(p.get_subscription_count() > 0 for p in image_pubs):
+            if settled is None and any(p.get_subscription_count() > 0 for p in image_pubs):
+                settled = time.monotonic() + SETTLE_S
+            if settled is not None and time.monotonic() >= settled:
+                break
             rclpy.spin_once(node, timeout_sec=0.05)
         time.sleep(args.start_delay)
         t_wall0 = time.monotonic()
