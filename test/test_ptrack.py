@@ -111,8 +111,7 @@ def test_the_shipped_tracker_lets_go_under_an_occluder_and_finds_the_point_again
 
 @pytest.mark.slow
 def test_true_tracks_agree_with_the_renderer_on_a_box_moved_by_a_known_displacement():
-    pytest.importorskip('mujoco')
-    from p2r_ros.sim.trackdata import render_plan
+    from p2r_ros.sim.trackdata import in_fresh_process, render_plan
 
     xml = """<mujoco><visual><map znear="0.01" zfar="20"/></visual>
       <worldbody><light directional="true" dir="0 0 -1"/><geom type="plane" size="1 1 0.1" rgba="0.3 0.5 0.3 1"/>
@@ -122,7 +121,7 @@ def test_true_tracks_agree_with_the_renderer_on_a_box_moved_by_a_known_displacem
     dx = 0.05
     pos = np.array([[0.0, 0.0, 0.05], [dx, 0.0, 0.05]])
     quat = np.array([[1.0, 0, 0, 0]] * 2)
-    rgb, truth = render_plan(xml, {'box': (pos, quat)}, 2, 128, agent='none')
+    rgb, truth = in_fresh_process(render_plan, xml, {'box': (pos, quat)}, 2, 128)
     f = 0.5 * 128 / np.tan(np.deg2rad(45) / 2)
     expected = f * dx / (1.0 - 0.1)  # the top face is 0.9 m from the camera
     start = np.array([[63.5, 63.5], [60.0, 66.0]])
@@ -132,17 +131,19 @@ def test_true_tracks_agree_with_the_renderer_on_a_box_moved_by_a_known_displacem
     np.testing.assert_allclose(moved[:, 1], 0.0, atol=0.05)
     assert tt.visible.all()
     assert truth.moved_bodies == [truth.body_at(start[:1])[0]]
-    # The renderer agrees: the red box's centroid moved by the same.
-    red = [np.argwhere((im[..., 0] > 150) & (im[..., 1] < 100)).mean(axis=0)[::-1] for im in rgb]
-    np.testing.assert_allclose(red[1] - red[0], [expected, 0.0], atol=0.5)
+    # The renderer agrees: the box's top face (its pixels 0.9 m away) moved by the same, and the frame shows it.
+    box = truth.moved_bodies[0]
+    top = [np.argwhere((truth.segmentation[t].astype(int) - 1 == box) & (np.abs(truth.depth[t] - 0.9) < 0.005))
+           .mean(axis=0)[::-1] for t in range(2)]
+    np.testing.assert_allclose(top[1] - top[0], [expected, 0.0], atol=0.5)
+    assert np.abs(rgb[1].astype(int) - rgb[0].astype(int)).max() > 50
 
 
 @pytest.mark.slow
 def test_a_randomized_clip_has_true_tracks_visible_in_its_query_frame(tmp_path):
-    pytest.importorskip('mujoco')
-    from p2r_ros.sim.trackdata import SceneSpec, load_clip, make_scene_clip
+    from p2r_ros.sim.trackdata import SceneSpec, in_fresh_process, load_clip, make_scene_clip
 
-    res = make_scene_clip(SceneSpec(out=str(tmp_path / 'c.npz'), seed=3, frames=6))
+    res = in_fresh_process(make_scene_clip, SceneSpec(out=str(tmp_path / 'c.npz'), seed=3, frames=6))
     assert 'error' not in res, res
     clip = load_clip(tmp_path / 'c.npz')
     assert clip['rgb'].shape == (6, 128, 128, 3)

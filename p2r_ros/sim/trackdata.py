@@ -499,6 +499,15 @@ def _run(job: tuple[Callable[[Any], dict[str, Any]], dict[str, Any]]) -> dict[st
     return fn(spec)
 
 
+def in_fresh_process(fn: Callable[..., Any], *args: Any) -> Any:
+    """``fn(*args)`` in a new (spawned) process: one MuJoCo renderer per process under OSMesa, and a GL backend
+    chosen before mujoco is imported there."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(1, mp_context=mp.get_context('spawn')) as pool:
+        return pool.submit(fn, *args).result()
+
+
 def load_clip(path: str | Path) -> dict[str, np.ndarray]:
     """A clip written by this module: ``rgb``, ``tracks``, ``visible`` and ``kind``."""
     with np.load(path) as z:
@@ -511,4 +520,4 @@ def index_clips(folder: str | Path) -> list[Path]:
 
 __all__ = ['TRAIN_TASKS', 'SceneSpec', 'EpisodeClipSpec', 'build_trackdata', 'clip_from_truth', 'index_clips',
            'load_clip', 'make_episode_clips', 'make_scene_clip', 'plan_trackdata', 'procedural_texture',
-           'random_scene', 'render_plan', 'render_scene', 'sample_queries']
+           'in_fresh_process', 'random_scene', 'render_plan', 'render_scene', 'sample_queries']
