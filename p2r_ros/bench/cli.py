@@ -66,6 +66,21 @@ def _link_rollouts(source: Path, out: Path) -> None:
             link.symlink_to(os.path.relpath(bag, link.parent), target_is_directory=True)
 
 
+def _truth_bench_flags(p: argparse.ArgumentParser) -> None:
+    """The flags of the benches that judge against the sim's truth tier by tier (points, gap)."""
+    p.add_argument('--data', default='.cache/bench', help='folder of tier datasets (tierA/, tierD/, ...)')
+    p.add_argument('--tiers', nargs='+', default=['A', 'D'], choices=TIERS)
+    p.add_argument('--quick', action='store_true', help='treat --data as one dataset (e.g. bags)')
+    p.add_argument('--demos', type=int, default=3, help='demos per task')
+    p.add_argument('--rollouts', type=int, default=None, help='only the first N rollouts of a task')
+    p.add_argument('--workers', type=int, default=2)
+    p.add_argument('--tasks', nargs='+', default=None, help='only these task folders')
+    p.add_argument('--json', default=None, help='write raw results here')
+    p.add_argument('--markdown', default=None, help='write the tables here')
+    p.add_argument('--set', action='append', default=[], metavar='NAME=VALUE', dest='overrides',
+                   help='a scorer parameter (repeatable)')
+
+
 def _per_tier(args: argparse.Namespace, what: str, evaluate: Callable[[Path], dict[str, Any]],
               table: Callable[[dict[str, Any], str], str]) -> int:
     """Evaluate each tier's dataset (or ``--data`` itself with ``--quick``), print its tables, write ``--json`` and
@@ -107,31 +122,11 @@ def main(argv: list[str] | None = None) -> int:
     q.add_argument('--set', action='append', default=[], metavar='NAME=VALUE', dest='overrides',
                    help='a scorer parameter for every P2R method, under the method\'s own (repeatable)')
     pt = sub.add_parser('points', help='selection, tracking and matching against the sim\'s ground truth')
-    pt.add_argument('--data', default='.cache/bench', help='folder of tier datasets (tierA/, tierD/, ...)')
-    pt.add_argument('--tiers', nargs='+', default=['A', 'D'], choices=TIERS)
-    pt.add_argument('--quick', action='store_true', help='treat --data as one dataset (e.g. bags)')
-    pt.add_argument('--demos', type=int, default=3, help='demos per task')
-    pt.add_argument('--rollouts', type=int, default=None, help='only the first N rollouts of a task')
-    pt.add_argument('--workers', type=int, default=2)
-    pt.add_argument('--tasks', nargs='+', default=None, help='only these task folders')
-    pt.add_argument('--json', default=None, help='write raw results here')
-    pt.add_argument('--markdown', default=None, help='write the tables here')
-    pt.add_argument('--set', action='append', default=[], metavar='NAME=VALUE', dest='overrides',
-                    help='a scorer parameter (repeatable)')
+    _truth_bench_flags(pt)
     gp = sub.add_parser('gap', help='the gap to the oracle by stage: selection, demo tracks, matches and rollout tracks '
                         'each replaced by the sim\'s truth')
-    gp.add_argument('--data', default='.cache/bench', help='folder of tier datasets (tierA/, tierD/, ...)')
-    gp.add_argument('--tiers', nargs='+', default=['A', 'D'], choices=TIERS)
-    gp.add_argument('--quick', action='store_true', help='treat --data as one dataset (e.g. bags)')
-    gp.add_argument('--demos', type=int, default=3, help='demos per task')
-    gp.add_argument('--rollouts', type=int, default=None, help='only the first N rollouts of a task')
-    gp.add_argument('--workers', type=int, default=2)
-    gp.add_argument('--tasks', nargs='+', default=None, help='only these task folders')
+    _truth_bench_flags(gp)
     gp.add_argument('--variants', nargs='+', default=None, help='only these variants (default: all)')
-    gp.add_argument('--json', default=None, help='write raw results here')
-    gp.add_argument('--markdown', default=None, help='write the tables here')
-    gp.add_argument('--set', action='append', default=[], metavar='NAME=VALUE', dest='overrides',
-                    help='a scorer parameter (repeatable)')
     lat = sub.add_parser('latency', help='live latency and sustained rate (640x480 RGB-D)')
     lat.add_argument('--cache', default='.cache/bench/latency')
     lat.add_argument('--seconds', type=float, default=4.0, help='publishing time per rate')
