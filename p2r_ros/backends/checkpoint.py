@@ -1,4 +1,4 @@
-"""Reading a weights file that this package wrote, with one-line errors a user can act on."""
+"""torch for the learned backends, and reading a weights file that this package wrote, with one-line errors."""
 
 from __future__ import annotations
 
@@ -6,6 +6,16 @@ from pathlib import Path
 from typing import Any
 
 from p2r_ros.errors import BackendError
+
+
+def require_torch(backend: str) -> Any:
+    """The torch module, or a :class:`BackendError` saying that ``backend`` needs it and how to install it."""
+    try:
+        import torch
+    except ImportError as err:
+        msg = f'the {backend} needs torch: pip install torch==2.13.0 (the CPU wheel is enough)'
+        raise BackendError(msg) from err
+    return torch
 
 
 def read_checkpoint(path: str | Path, *, what: str, kind: str, fmt: str, hint: str) -> dict[str, Any]:

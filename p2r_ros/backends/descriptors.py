@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from p2r_ros.backends.checkpoint import read_checkpoint
+from p2r_ros.backends.checkpoint import read_checkpoint, require_torch
 from p2r_ros.backends.dinov2 import soft_argmax_rows
 from p2r_ros.core.match import ContentCache, MatchResult, _check_inputs, carry_points
 from p2r_ros.errors import BackendError
@@ -33,12 +33,7 @@ FORMAT = 'p2r-descriptors-1'
 
 
 def _torch() -> Any:
-    try:
-        import torch
-    except ImportError as err:
-        msg = 'the descriptors matcher needs torch: pip install torch==2.13.0 (the CPU wheel is enough)'
-        raise BackendError(msg) from err
-    return torch
+    return require_torch('descriptors matcher')
 
 
 def build_net(dim: int = 16, widths: tuple[int, int, int] = (32, 64, 96)) -> Any:

@@ -4,14 +4,17 @@ After the TAP models (TAPIR, LocoTrack, CoTracker3), cut down to what two CPU co
 
 - a small fully convolutional encoder gives unit-length features at strides 2, 4 and 8 of the image
   (resized so that its longer side is at most ``max_side_px``);
-- each point keeps two templates: its feature in the query frame (found again after any occlusion), and
-  its feature where it was last seen (follows a turning face);
+- each point keeps two templates: its feature in the query frame (found again after any occlusion), and a
+  second one, which is the query's too by default (``update_template`` makes it follow the point's look; that
+  drifted on held-out clips, docs/benchmark_findings.md);
 - every frame, the templates are correlated with a window of each level around the point's last position
   (radius 3, 3 and 4 cells: +-6, +-12 and +-32 px at the network's scale). A small network reads the six
   correlation windows, their soft arg-max and peaks, and gives an offset and a visibility logit; a
   second pass around the new estimate refines it below a pixel;
 - a point that the network calls hidden keeps its last visible position: it is not dragged by what
-  covers it, and the window search finds it again when it reappears (within +-32 px).
+  covers it, and the window search finds it again when it reappears (within +-32 px);
+- where Lucas-Kanade passes its forward-backward check and lands within ``agree_px`` of the network's
+  estimate, its position is taken (``motion='lk'``, the default).
 
 It is causal: each :meth:`PtrackTracker.step` takes one frame and returns that frame's positions
 (``latency_frames = 0``). ``p2r-train tracker`` (:mod:`p2r_ros.train.tracker`) trains the network on
@@ -26,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from p2r_ros.backends.checkpoint import read_checkpoint
+from p2r_ros.backends.checkpoint import read_checkpoint, require_torch
 from p2r_ros.core.track import TrackStep, dilate_mask, mask_at
 from p2r_ros.core.types import Frame
 from p2r_ros.errors import BackendError, InputError
@@ -43,12 +46,7 @@ DEFAULT_ARCH = {'widths': [32, 64, 96], 'dims': [32, 48, 64], 'hidden': 384}
 
 
 def _torch() -> Any:
-    try:
-        import torch
-    except ImportError as err:
-        msg = 'the ptrack tracker needs torch: pip install torch==2.13.0 (the CPU wheel is enough)'
-        raise BackendError(msg) from err
-    return torch
+    return require_torch('ptrack tracker')
 
 
 def _offsets(radius: int) -> np.ndarray:
@@ -263,12 +261,16 @@ class PtrackTracker:
                 'agent_mask_dilate_px': int(getattr(config, 'agent_mask_dilate_px', 2))}
         return cls(net, header, **{**args, **overrides})
 
-    def _features(self, rgb: np.ndarray) -> list[Any]:
+    def _work_image(self, rgb: np.ndarray) -> np.ndarray:
+        """``rgb`` at the size the network sees (:func:`work_size`)."""
         import cv2
 
-        torch = self.torch
         h, w = self._work
-        img = rgb if rgb.shape[:2] == (h, w) else cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+        return rgb if rgb.shape[:2] == (h, w) else cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+
+    def _features(self, img: np.ndarray) -> list[Any]:
+        """The network's features of a work-size image."""
+        torch = self.torch
         x = torch.from_numpy(np.ascontiguousarray(normalise(img)))[None]
         with torch.inference_mode():
             return self.net.encode(x)
@@ -281,20 +283,20 @@ class PtrackTracker:
         self._work = work_size(h, w, self.max_side)
         self._scale = np.array([self._work[1] / w, self._work[0] / h], np.float32)
         self._pos = pts * self._scale
-        feats = self._features(frame.rgb)
+        img = self._work_image(frame.rgb)
+        feats = self._features(img)
         with torch.inference_mode():
             self._q0 = self.net.query(feats, torch.from_numpy(self._pos)[None])
         self._qt = [q.clone() for q in self._q0]
         self._hidden_for = np.zeros(len(pts), np.float32)
-        self._gray = self._to_gray(frame.rgb)
+        self._gray = self._to_gray(img)
 
-    def _to_gray(self, rgb: np.ndarray) -> np.ndarray | None:
+    def _to_gray(self, img: np.ndarray) -> np.ndarray | None:
+        """A work-size image in gray, for Lucas-Kanade (None with ``motion='net'``)."""
         if self.motion != 'lk':
             return None
         import cv2
 
-        h, w = self._work
-        img = rgb if rgb.shape[:2] == (h, w) else cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
         return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
 
     def _lucas_kanade(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -302,15 +304,16 @@ class PtrackTracker:
         import cv2
 
         win, levels, fb = self.lk
-        prev = self._pos.reshape(-1, 1, 2).astype(np.float32)
+        prev = np.ascontiguousarray(self._pos, np.float32)
         crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
-        p1, st1, _ = cv2.calcOpticalFlowPyrLK(self._gray, gray, prev, None, winSize=(win, win), maxLevel=levels,
-                                              criteria=crit)
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(self._gray, gray, prev.reshape(-1, 1, 2), None, winSize=(win, win),
+                                              maxLevel=levels, criteria=crit)
         p0, st2, _ = cv2.calcOpticalFlowPyrLK(gray, self._gray, p1, None, winSize=(win, win), maxLevel=levels,
                                               criteria=crit)
         p1, p0 = p1.reshape(-1, 2), p0.reshape(-1, 2)
-        ok = (st1.ravel() > 0) & (st2.ravel() > 0) & (np.linalg.norm(p0 - self._pos, axis=1) < fb)
-        ok &= np.isfinite(p1).all(1)
+        # Both directions converged and the round trip within fb px. (Not the lk tracker's kernels.lk_verdict: that
+        # also refuses a point outside the image, which here the visibility check after the network does.)
+        ok = (st1.ravel() > 0) & (st2.ravel() > 0) & (np.linalg.norm(p0 - prev, axis=1) < fb) & np.isfinite(p1).all(1)
         return p1, ok
 
     def correct(self, which: np.ndarray, points: np.ndarray) -> None:
@@ -334,10 +337,11 @@ class PtrackTracker:
         prev_threads = torch.get_num_threads()
         if self.threads:
             torch.set_num_threads(self.threads)
-        gray = self._to_gray(frame.rgb)
+        img = self._work_image(frame.rgb)
+        gray = self._to_gray(img)
         lk_pos, lk_ok = self._lucas_kanade(gray) if gray is not None else (self._pos, np.zeros(n, bool))
         try:
-            feats = self._features(frame.rgb)
+            feats = self._features(img)
             with torch.inference_mode():
                 # The search starts where Lucas-Kanade puts the point (where it is sure), else at its last position.
                 centre = torch.from_numpy(np.where(lk_ok[:, None], lk_pos, self._pos).astype(np.float32))[None]
@@ -374,8 +378,3 @@ class PtrackTracker:
         self._hidden_for = np.where(visible, 0.0, self._hidden_for + 1.0).astype(np.float32)
         self._pos = new
         return TrackStep((new / self._scale).astype(np.float32), visible)
-
-
-def make_ptrack(config: Any, **overrides: Any) -> PtrackTracker:
-    """The tracker factory registered under ``ptrack``."""
-    return PtrackTracker.from_config(config, **overrides)
