@@ -1,29 +1,38 @@
-"""TAP-Vid figures of Lucas-Kanade and of the ptrack tracker's inference variants on held-out clips (docs/backends.md).
+"""TAP-Vid figures of Lucas-Kanade and of the ptrack tracker's inference variants on held-out clips
+(docs/benchmark_findings.md, "The tracker against the truth").
 
-    python scripts/ptrack_variants.py 84    # the first N clips of .cache/train/tracks_val (p2r-sim trackdata --seed 1)
+    python scripts/ptrack_variants.py 84    # the first N clips (shuffled with seed 0) of .cache/train/tracks_val
+                                            # (p2r-sim trackdata --out .cache/train/tracks_val ... --seed 1)
 """
-import numpy as np, random, json, sys
-from p2r_ros.backends.ptrack import load_weights, PtrackTracker, DEFAULT_WEIGHTS
-from p2r_ros.sim.trackdata import index_clips, load_clip
-from p2r_ros.core.track import track_sequence, make_tracker
+
+from __future__ import annotations
+
+import random
+import sys
+
+from p2r_ros.backends.ptrack import DEFAULT_WEIGHTS, PtrackTracker, load_weights
 from p2r_ros.config import scorer_config
-from p2r_ros.core.types import Frame
-from p2r_ros.bench.metrics import tapvid_metrics
-net, h = load_weights(DEFAULT_WEIGHTS)
-paths = index_clips('.cache/train/tracks_val')
-random.Random(0).shuffle(paths)
-variants = {'lk': lambda: make_tracker(scorer_config()),
-            'ptrack (lk motion, template follows)': lambda: PtrackTracker(net, h),
-            'ptrack (lk motion, query template only)': lambda: PtrackTracker(net, h, update_template=False),
-            'ptrack (net motion, template follows)': lambda: PtrackTracker(net, h, motion='net'),
-            'ptrack (net motion, query template only)': lambda: PtrackTracker(net, h, motion='net', update_template=False)}
-out = {}
-for name, mk in variants.items():
-    rows = []
-    for p in paths[:int(sys.argv[1])]:
-        c = load_clip(p)
-        frames = [Frame(rgb=np.ascontiguousarray(im), stamp_ns=i) for i, im in enumerate(c['rgb'])]
-        pred, pv = track_sequence(mk(), frames, c['tracks'][0])
-        rows.append(tapvid_metrics(pred, pv, c['tracks'], c['visible'], c['rgb'].shape[1:3]))
-    out[name] = {k: round(float(np.mean([r[k] for r in rows])), 3) for k in ('delta_avg', 'occlusion_accuracy', 'average_jaccard')}
-    print(name, out[name], flush=True)
+from p2r_ros.core.track import make_tracker
+from p2r_ros.sim.trackdata import index_clips
+from p2r_ros.train.tracker import evaluate_clips
+
+
+def main() -> None:
+    n = int(sys.argv[1]) if len(sys.argv) > 1 else 84
+    net, header = load_weights(DEFAULT_WEIGHTS)
+    paths = index_clips('.cache/train/tracks_val')
+    random.Random(0).shuffle(paths)
+    lk = scorer_config({})
+    variants = {
+        'lk': lambda: make_tracker(lk),
+        'ptrack (lk motion, template follows)': lambda: PtrackTracker(net, header, update_template=True),
+        'ptrack (lk motion, query template only)': lambda: PtrackTracker(net, header),
+        'ptrack (net motion, template follows)': lambda: PtrackTracker(net, header, motion='net', update_template=True),
+        'ptrack (net motion, query template only)': lambda: PtrackTracker(net, header, motion='net'),
+    }
+    for name, m in evaluate_clips(variants, paths[:n]).items():
+        print(name, {k: round(v, 3) for k, v in m.items()})
+
+
+if __name__ == '__main__':
+    main()

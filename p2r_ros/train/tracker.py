@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -227,25 +227,20 @@ def train(clips: ClipSet, *, iters: int, batch: int = 8, targets: int = 5, point
     return net.eval(), report
 
 
-def evaluate_clips(net: Any, header: dict[str, Any], paths: Sequence[Path], *, max_clips: int | None = None,
-                   lk_config: Any = None) -> dict[str, dict[str, float]]:
-    """TAP-Vid metrics of the online tracker (and of Lucas-Kanade, given its config) on held-out clips."""
-    from p2r_ros.backends.ptrack import PtrackTracker
+def evaluate_clips(trackers: Mapping[str, Callable[[], Any]], paths: Sequence[Path]) -> dict[str, dict[str, float]]:
+    """TAP-Vid metrics (means over the clips) of each tracker, ``{name: make a new tracker}``, on held-out clips,
+    each clip read once and queried at its first frame."""
     from p2r_ros.bench.metrics import tapvid_metrics
-    from p2r_ros.core.track import make_tracker, track_sequence
+    from p2r_ros.core.track import track_sequence
     from p2r_ros.core.types import Frame
     from p2r_ros.sim.trackdata import load_clip
 
-    rows: dict[str, list[dict[str, float]]] = {'ptrack': [], 'lk': []}
-    for p in list(paths)[:max_clips]:
+    rows: dict[str, list[dict[str, float]]] = {name: [] for name in trackers}
+    for p in paths:
         c = load_clip(p)
         frames = [Frame(rgb=np.ascontiguousarray(im), stamp_ns=i) for i, im in enumerate(c['rgb'])]
-        q = c['tracks'][0]
-        trackers = {'ptrack': PtrackTracker(net, header)}
-        if lk_config is not None:
-            trackers['lk'] = make_tracker(lk_config)
-        for name, tr in trackers.items():
-            pred, pv = track_sequence(tr, frames, q)
+        for name, make in trackers.items():
+            pred, pv = track_sequence(make(), frames, c['tracks'][0])
             rows[name].append(tapvid_metrics(pred, pv, c['tracks'], c['visible'], c['rgb'].shape[1:3]))
     return {k: {m: float(np.nanmean([r[m] for r in v])) for m in ('delta_avg', 'occlusion_accuracy', 'average_jaccard')}
             for k, v in rows.items() if v}
@@ -274,7 +269,12 @@ def train_from_clips(data: Sequence[str | Path], out: str | Path, *, val: Sequen
     val_paths = [p for d in val for p in index_clips(d)]
     if val_paths:
         t = time.time()
-        report['validation'] = evaluate_clips(net, header, val_paths, lk_config=scorer_config({}))
+        from p2r_ros.backends.ptrack import PtrackTracker
+        from p2r_ros.core.track import make_tracker
+
+        lk_config = scorer_config({})
+        report['validation'] = evaluate_clips({'ptrack': lambda: PtrackTracker(net, header),
+                                               'lk': lambda: make_tracker(lk_config)}, val_paths)
         report['validation']['clips'] = len(val_paths)
         log(f'validation on {len(val_paths)} clips ({time.time() - t:.0f} s): {json.dumps(report["validation"])}')
     Path(str(out) + '.json').write_text(json.dumps(report, indent=1))
