@@ -57,6 +57,17 @@ class TruthMatcher:
         return MatchResult(self.points.copy(), np.ones(len(self.points), np.float32))
 
 
+def true_tracks(truth: Any, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The true ``(T, n, 2)`` tracks and ``(T, n)`` visibility of ``(n, 2)`` pixels of ``truth``'s first frame; a point
+    with no surface (NaN) stays where it was given."""
+    pts = np.asarray(points, np.float64)
+    tt = truth.tracks(pts)
+    tracks = tt.tracks.copy()
+    bad = ~np.isfinite(tracks).all(-1)
+    tracks[bad] = np.broadcast_to(pts[None], tracks.shape)[bad]
+    return tracks, tt.visible
+
+
 class TruthTracker:
     """A tracker that replays the true tracks of whatever points it is started on (``truth``: the rollout's)."""
 
@@ -70,12 +81,8 @@ class TruthTracker:
         self._t = 0
 
     def start(self, frame: Any, points: np.ndarray) -> None:
-        tt = self.truth.tracks(np.asarray(points, np.float64))
-        tracks = tt.tracks.copy()
-        # Where a point has no surface (NaN), it stays where it was started.
-        bad = ~np.isfinite(tracks).all(-1)
-        tracks[bad] = np.broadcast_to(np.asarray(points, np.float64)[None], tracks.shape)[bad]
-        self._tracks, self._vis, self._t = tracks.astype(np.float32), tt.visible, 0
+        tracks, self._vis = true_tracks(self.truth, points)
+        self._tracks, self._t = tracks.astype(np.float32), 0
 
     def step(self, frame: Any) -> TrackStep:
         self._t = min(self._t + 1, len(self._tracks) - 1)
@@ -92,12 +99,7 @@ def _selection(sel: SeedSelection, truth: Any, config: Any, stages: tuple[str, .
         return None
     tracks, visible = sel.tracks.copy(), sel.visible.copy()
     if 'demo_tracks' in stages:
-        tt = truth.tracks(sel.seeds[keep])
-        t = tt.tracks
-        bad = ~np.isfinite(t).all(-1)
-        t[bad] = np.broadcast_to(sel.seeds[keep][None], t.shape)[bad]
-        tracks[:, keep] = t
-        visible[:, keep] = tt.visible
+        tracks[:, keep], visible[:, keep] = true_tracks(truth, sel.seeds[keep])
     return SeedSelection(sel.seeds, tracks, visible, keep, dict(sel.counts))
 
 
