@@ -563,12 +563,14 @@ def rescore(demo_path: str | Path, bags: Sequence[Path], out: Path, *, cfg: Any,
             scored[job.episode] = res
             on_result(res)
     if resume:  # the outputs of episodes that are not in this run go
-        names = {_file_name(j.episode) for j in jobs}
+        plot_names = {_file_name(j.episode) for j in jobs}
         for p in (out / 'plots').glob('*.png'):
-            if p.stem not in names and p.name != 'rewards.png':
+            if p.stem not in plot_names and p.name != 'rewards.png':
                 p.unlink()
+        # A reward bag lies at bags/<episode>, and an episode name may hold a folder ('x/r'): keep the top ones.
+        bag_tops = {Path(j.episode).parts[0] for j in jobs} | {Path(PARTIAL_BAGS).name}
         for p in (out / 'bags').iterdir() if (out / 'bags').is_dir() else ():
-            if p.name not in {j.episode for j in jobs} and p.name != '.partial':
+            if p.name not in bag_tops:
                 shutil.rmtree(p, ignore_errors=True)
     try:
         return _score_and_write(out, demo, jobs, todo, scored, failed, notes, key, ray_address=ray_address,
