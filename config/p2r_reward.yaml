@@ -26,6 +26,9 @@
     depth_tolerance_m: 0.005
     depth_tolerance_fraction: 0.005
     agent_occlusion: false
+    depth_occlusion: false
+    depth_occlusion_m: 0.03
+    depth_occlusion_fraction: 0.02
     agent_mask_dilate_px: 2
     min_motion_px: 2.0
     min_motion_fraction: 0.25

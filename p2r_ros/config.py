@@ -151,6 +151,12 @@ SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
               low=0.0, high=1.0),
     ParamSpec('agent_occlusion', False, 'The LK tracker hides points on or near the agent mask and moves them '
               'with their neighbours (measured worse on the benchmark, so off by default).'),
+    ParamSpec('depth_occlusion', False, 'With depth: a tracked point whose surface is suddenly nearer the camera (an '
+              'arm passing over it) is hidden and held where it was, instead of dragged along.'),
+    ParamSpec('depth_occlusion_m', 0.03, 'depth_occlusion: a surface this much nearer than the point (plus '
+              'depth_occlusion_fraction of its depth) covers it.', low=0.001, high=1.0, unit='m'),
+    ParamSpec('depth_occlusion_fraction', 0.02, 'The part of depth_occlusion_m that grows with depth.', low=0.0,
+              high=1.0),
     ParamSpec('agent_mask_dilate_px', 2, 'Grows the agent mask by this many pixels.', low=0, high=50,
               unit='px'),
     ParamSpec('min_motion_px', 2.0, 'A demo track whose largest displacement from its start is below '

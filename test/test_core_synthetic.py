@@ -233,3 +233,58 @@ def test_sift_demo_features_are_cached_by_content(demo_frames):
     other[0, 0] ^= 1  # one pixel differs: not served from the cache
     SiftMatcher(upscale_below_px=256).match(other, pts, rollout_rgb)
     assert len(SiftMatcher._demo_cache) == 2
+
+
+def _arm_over_a_table(frames: int = 36, seed: int = 3):
+    """A textured bar (an arm, 0.8 m from the camera) sweeps left at 3 px a frame over a textured table (1.0 m).
+    Returns the frames (RGB-D) and the columns the bar covers in each."""
+    import cv2
+
+    from p2r_ros.core.types import Frame
+
+    rng = np.random.default_rng(seed)
+    table = cv2.resize(rng.uniform(40, 220, (32, 32, 3)).astype(np.float32), (W, H), interpolation=cv2.INTER_CUBIC)
+    bar = cv2.resize(rng.uniform(0, 255, (32, 6, 3)).astype(np.float32), (18, H), interpolation=cv2.INTER_CUBIC)
+    K = np.array([[100.0, 0, W / 2], [0, 100.0, H / 2], [0, 0, 1]])
+    out, spans = [], []
+    for t in range(frames):
+        rgb, depth = table.copy(), np.full((H, W), 1.0, np.float32)
+        x0 = W - 3 * t
+        lo, hi = max(0, x0), max(0, min(W, x0 + 18))
+        if hi > lo:
+            rgb[:, lo:hi] = bar[:, lo - x0:hi - x0]
+            depth[:, lo:hi] = 0.8
+        spans.append((x0, x0 + 18))
+        out.append(Frame(rgb=np.clip(rgb, 0, 255).astype(np.uint8), stamp_ns=t, depth=depth, K=K))
+    return out, spans
+
+
+def test_depth_occlusion_holds_the_table_points_that_the_arm_passes_over():
+    """Lucas-Kanade alone drags table points along with a textured arm; behind the depth gate they are hidden
+    while the arm covers them, stay near where they are, and most are seen again once it has passed. (The
+    gate cannot see the 1 to 3 px that Lucas-Kanade's coarse pyramid levels pull a point towards the arm's
+    edge before it covers the point: the point's own depth is still the table's.)"""
+    frames, spans = _arm_over_a_table()
+    seeds = grid_points(H, W, 12)
+    covered = np.array([(seeds[:, 0] >= a - 1) & (seeds[:, 0] <= b) for a, b in spans])  # (T, n)
+    passed = covered.any(axis=0) & ~covered[-6:].any(axis=0)  # the arm went over them and is gone
+    assert passed.sum() >= 30
+    plain, _ = track_sequence(make_tracker(scorer_config(depth_occlusion=False)), frames, seeds)
+    gated, visible = track_sequence(make_tracker(scorer_config(depth_occlusion=True)), frames, seeds)
+    drag_plain = np.linalg.norm(plain[-1] - seeds, axis=-1)[passed]
+    drag_gated = np.linalg.norm(gated - seeds, axis=-1).max(axis=0)[passed]
+    assert np.median(drag_plain) > 20.0, drag_plain  # the failure the gate is for
+    assert np.median(drag_gated) <= 3.0 and np.percentile(drag_gated, 90) <= 6.0, drag_gated
+    inner = covered & np.roll(covered, 1, axis=0) & np.roll(covered, -1, axis=0)  # not at the arm's edges
+    assert (~visible[inner]).mean() >= 0.9
+    assert visible[-1, passed].mean() >= 0.6
+
+
+def test_depth_occlusion_passes_frames_without_depth_through():
+    frames, _ = _arm_over_a_table(frames=8)
+    seeds = grid_points(H, W, 8)
+    no_depth = [type(f)(rgb=f.rgb, stamp_ns=f.stamp_ns) for f in frames]
+    a, va = track_sequence(make_tracker(scorer_config(depth_occlusion=False)), no_depth, seeds)
+    b, vb = track_sequence(make_tracker(scorer_config(depth_occlusion=True)), no_depth, seeds)
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(va, vb)

@@ -278,9 +278,10 @@ def _demo_tracker(config: Any, *, max_agent_share: float = 0.25) -> Any:
     """The demo's tracker: the configured one, hiding points that the agent covers where masks are used
     (with LK: also points whose window is more than ``max_agent_share`` agent)."""
     if config.tracker == 'lk':
-        from p2r_ros.core.track import _make_lk
+        from p2r_ros.core.track import _make_lk, gate_by_depth
 
-        return _make_lk(config, use_agent_mask=config.use_agent_mask, max_agent_share=max_agent_share)
+        return gate_by_depth(_make_lk(config, use_agent_mask=config.use_agent_mask, max_agent_share=max_agent_share),
+                             config)
     return make_tracker(replace(config, agent_occlusion=bool(config.use_agent_mask)))
 
 

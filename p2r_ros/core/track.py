@@ -329,14 +329,93 @@ def _make_lk(config: Any, **overrides: Any) -> PointTracker:
 register('tracker', 'lk', _make_lk)
 
 
+class DepthOcclusionGate:
+    """Hides a point when something comes in front of it, and holds it where it was (any tracker, RGB-D frames).
+
+    A 2-D tracker cannot tell an arm passing over a background point from the point moving: Lucas-Kanade
+    follows the arm's texture and drags the point along. Depth can. Each point keeps the depth it was last
+    seen at; when the tracker's new position lies on a surface nearer the camera by more than
+    ``tolerance_m`` (plus ``tolerance_fraction`` of that depth), the point is covered (or the tracker jumped
+    onto the occluder): it is reported hidden, it stays at its last position, and the tracker is put back
+    there (``correct``). It is seen again once the tracker finds it on a surface at its depth. (Moving a
+    covered point with its visible neighbours instead, as :func:`propagate_hidden` does, measured worse on
+    ``bags/``: the neighbours next to an occluder's edge are pushed along by it; docs/benchmark_findings.md.)
+    Where a covered point is on an object that moves, the rigid filter of the rollout (``rigid_filter``)
+    puts it back on its object's motion. A moving
+    object's own depth changes a little from frame to frame, an occluder's by centimetres at once. Frames
+    without depth, and points where the depth has no valid value, pass through unchanged.
+    """
+
+    def __init__(self, inner: PointTracker, *, tolerance_m: float, tolerance_fraction: float,
+                 min_depth: float, max_depth: float) -> None:
+        self.inner = inner
+        self.name = inner.name
+        self.latency_frames = getattr(inner, 'latency_frames', 0)
+        self.tolerance_m = float(tolerance_m)
+        self.tolerance_fraction = float(tolerance_fraction)
+        self.depth_range = (float(min_depth), float(max_depth))
+        self._pos: np.ndarray | None = None
+        self._ref: np.ndarray | None = None
+
+    def _depth(self, frame: Frame, points: np.ndarray) -> np.ndarray:
+        from p2r_ros.core.geometry import sample_depth
+
+        if frame.depth is None or len(points) == 0:
+            return np.full(len(points), np.nan)
+        return sample_depth(frame.depth, points, min_depth=self.depth_range[0], max_depth=self.depth_range[1],
+                            radius=1)
+
+    def start(self, frame: Frame, points: np.ndarray) -> None:
+        self.inner.start(frame, points)
+        self._pos = np.asarray(points, np.float32).reshape(-1, 2).copy()
+        self._ref = self._depth(frame, self._pos)
+
+    def correct(self, which: np.ndarray, points: np.ndarray) -> None:
+        if self._pos is None or len(which) == 0:
+            return
+        self._pos[which] = points
+        self.inner.correct(which, points)
+
+    def step(self, frame: Frame) -> TrackStep:
+        if self._pos is None or self._ref is None:
+            raise InputError('tracker stepped before start(); call start(first_frame, points) first')
+        s = self.inner.step(frame)
+        if frame.depth is None or len(s.points) == 0:
+            self._pos = s.points.copy()
+            return s
+        d = self._depth(frame, s.points)
+        known = np.isfinite(d) & np.isfinite(self._ref)
+        nearer = known & (d < self._ref - (self.tolerance_m + self.tolerance_fraction * self._ref))
+        points = np.where(nearer[:, None], self._pos, s.points).astype(np.float32)
+        visible = s.visible & ~nearer
+        # A point is seen again where the tracker sees it at its depth; its depth follows it where it is seen.
+        seen = visible & np.isfinite(d)
+        self._ref = np.where(seen, d, self._ref)
+        idx = np.flatnonzero(nearer)
+        if idx.size:
+            self.inner.correct(idx, points[idx])
+        self._pos = points
+        return TrackStep(points.copy(), visible)
+
+
+def gate_by_depth(tracker: PointTracker, config: Any) -> PointTracker:
+    """``tracker`` behind a :class:`DepthOcclusionGate` when ``config.depth_occlusion`` is on, else itself."""
+    if not getattr(config, 'depth_occlusion', False) or not hasattr(tracker, 'correct'):
+        return tracker
+    return DepthOcclusionGate(tracker, tolerance_m=config.depth_occlusion_m,
+                              tolerance_fraction=config.depth_occlusion_fraction,
+                              min_depth=config.min_depth_m, max_depth=config.max_depth_m)
+
+
 def tracker_names() -> tuple[str, ...]:
     """Every registered tracker (the core's and the plugins')."""
     return names('tracker')
 
 
 def make_tracker(config: Any) -> PointTracker:
-    """A new tracker named by ``config.tracker`` (:func:`tracker_names`)."""
-    return make_backend('tracker', config.tracker, config)
+    """A new tracker named by ``config.tracker`` (:func:`tracker_names`), behind the depth gate where it is on
+    (:func:`gate_by_depth`)."""
+    return gate_by_depth(make_backend('tracker', config.tracker, config), config)
 
 
 def track_sequence(
