@@ -62,6 +62,8 @@
     demo_depth_topic: "/camera/depth/image_raw"
     demo_camera_info_topic: "/camera/color/camera_info"
     demo_agent_mask_topic: "/camera/agent_mask"
+    color_transport: "raw"
+    depth_transport: "raw"
     use_depth: true
     sync_tolerance_s: 0.02
     sync_timeout_s: 0.5

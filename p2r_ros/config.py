@@ -29,6 +29,9 @@ TRACKERS = tracker_names()
 MATCHERS = matcher_names()
 REWARDS = tuple(REWARD_CLASSES)
 POINT_SELECTIONS = ('rigid', 'motion')
+#: The live node's transports per stream (image_transport's names; its subtopic is the name after the topic).
+COLOR_TRANSPORTS = ('raw', 'compressed')
+DEPTH_TRANSPORTS = ('raw', 'compressedDepth')
 #: When a change made at run time (``ros2 param set``) takes effect.
 NOW, NEXT_EPISODE = 'now', 'next_episode'
 
@@ -221,6 +224,13 @@ NODE_PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec('demo_depth_topic', _BAG.depth, 'Depth topic when demo_path is a bag ("" for none).'),
     ParamSpec('demo_camera_info_topic', _BAG.camera_info, 'CameraInfo topic when demo_path is a bag.'),
     ParamSpec('demo_agent_mask_topic', _BAG.agent_mask, 'Agent mask topic when demo_path is a bag ("" for none).'),
+    ParamSpec('color_transport', 'raw', 'How colour arrives, as image_transport names it: raw (sensor_msgs/Image on '
+              'color/image_raw) or compressed (sensor_msgs/CompressedImage, jpeg or png, on color/image_raw/compressed, '
+              'the remapped colour topic plus /compressed). Images are decoded on the worker thread.',
+              choices=COLOR_TRANSPORTS, applies=NOW),
+    ParamSpec('depth_transport', 'raw', 'How depth arrives: raw (sensor_msgs/Image, 16UC1 mm or 32FC1 m, on '
+              'depth/image_raw) or compressedDepth (compressed_depth_image_transport\'s PNG, 16UC1 or 32FC1, on '
+              'depth/image_raw/compressedDepth).', choices=DEPTH_TRANSPORTS, applies=NOW),
     ParamSpec('use_depth', True, 'Subscribe to depth/image_raw and pair it with colour (not with point_dims 2d, '
               'which never reads depth). agent_mask is subscribed only while agent_occlusion is on with the lk '
               'tracker, the one user of a rollout mask.'),

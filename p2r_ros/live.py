@@ -26,7 +26,7 @@ import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping, Protocol
+from typing import Any, Callable, Mapping, Protocol, Sequence
 
 import numpy as np
 
@@ -36,7 +36,7 @@ from p2r_ros.core.types import DemoTracks, Frame
 from p2r_ros.core.views import check_pose, transform_matrix
 from p2r_ros.errors import InputError, P2RError
 from p2r_ros.io import images
-from p2r_ros.io.bag import CameraTopics
+from p2r_ros.io.bag import COMPRESSED_TYPE, IMAGE_TYPE, CameraTopics
 from p2r_ros.io.demo_source import check_demo_source, load_demo
 from p2r_ros.io.sync import DROP_CAUSES, PairedFrame, StampPairer
 
@@ -293,18 +293,36 @@ class LivePipeline:
         return self._pairer.needs
 
     # -- messages (called as they arrive; short) ------------------------------------------------
+    def subscribed(self, role: str) -> str:
+        """The topic that a stream is read from: its topic, or image_transport's compressed subtopic of it as
+        ``color_transport`` / ``depth_transport`` say."""
+        topic = self.topics.of(role)
+        transport = {'color': self._node_cfg.color_transport, 'depth': self._node_cfg.depth_transport}.get(role, 'raw')
+        return topic if transport == 'raw' else f'{topic.rstrip("/")}/{transport}'
+
     def push(self, role: str, payload: Any, stamp_ns: int | None = None) -> None:
         """A message of ``role`` ('color', 'depth' or 'mask'): serialized ``sensor_msgs/Image`` CDR bytes
         (read in place), an Image-like object, or an array (rgb ``(H, W, 3) uint8``, depth ``(H, W)
         float32`` m, mask ``(H, W) bool``) with its ``stamp_ns``."""
+        self._push(role, payload, stamp_ns, compressed=False)
+
+    def push_compressed(self, role: str, payload: Any) -> None:
+        """A ``sensor_msgs/CompressedImage`` of ``role`` ('color': jpeg/png; 'depth': compressedDepth), serialized
+        (CDR bytes) or as a message object. It is decoded on the worker thread, not here."""
+        self._push(role, payload, None, compressed=True)
+
+    def _push(self, role: str, payload: Any, stamp_ns: int | None, *, compressed: bool) -> None:
         now = self.clock()
-        topic = self.topics.of(role)
+        topic = self.subscribed(role) if compressed else self.topics.of(role)
         if role == 'color':
             self.counters.frames_in += 1
             self._colour_since_end += 1
             self._colour_came(now)
         try:
-            if isinstance(payload, (bytes, bytearray, memoryview)):
+            if compressed:
+                payload = images.compressed_from_cdr(payload, topic) if isinstance(
+                    payload, (bytes, bytearray, memoryview)) else images.compressed_message(payload, topic)
+            elif isinstance(payload, (bytes, bytearray, memoryview)):
                 payload = images.image_from_cdr(payload, topic)
             if stamp_ns is None:
                 stamp_ns = _stamp_of(payload, topic)
@@ -520,7 +538,9 @@ class LivePipeline:
                                   'demo_path': self._node_cfg.demo_path,
                                   'latency_ms_p50': float(np.percentile(lat, 50)),
                                   'latency_ms_p99': float(np.percentile(lat, 99)),
-                                  'last_problem': self._problem.aged(now) if self._problem else ''}
+                                  'last_problem': self._problem.aged(now) if self._problem else '',
+                                  'subscribed': ' '.join(self.subscribed(r) for r in ('color', *self._pairer.needs)),
+                                  'transport_hint': self._transport_hint() if not self.counters.frames_in else ''}
         if status in ('failed', 'none'):
             level, message = 'error', self._demo_problem()
         elif status == 'ready' and self._demo_error:
@@ -675,18 +695,53 @@ class LivePipeline:
         elif self._ended_once:
             why = f'no frame on {t.color} since the last episode ended'
         else:
-            why = f'no frame received yet on {t.color}{with_what}'
+            why = f'no frame received yet on {self.subscribed("color")}{with_what}'
+            hint = self._transport_hint()
+            why += f'; {hint}' if hint else ''
         # A problem seen before the last episode ended belongs to that episode, not to this start.
         if self._problem is not None and self._problem.at_ns >= self._ended_ns:
             why += f'; last problem: {self._problem.aged(now)}'
         return why
 
+    def _transport_hint(self) -> str:
+        """Where a camera publishes a stream in a type or transport that the node does not read: what to set
+        (from the graph's topic types, where the sink can list them); '' where nothing looks wrong."""
+        topic_types = getattr(self.sink, 'topic_types', None)
+        if topic_types is None:
+            return ''
+        try:
+            known: Mapping[str, Sequence[str]] = topic_types()
+        except Exception:  # the graph cannot be listed now: no hint
+            return ''
+        for role, param, packed in (('color', 'color_transport', 'compressed'),
+                                    ('depth', 'depth_transport', 'compressedDepth')):
+            if role != 'color' and role not in self._pairer.needs:
+                continue
+            base, now = self.topics.of(role), self.subscribed(role)
+            sub = f'{base.rstrip("/")}/{packed}'
+            if now == base and COMPRESSED_TYPE in known.get(sub, ()):
+                return f'a CompressedImage publisher is on {sub}; set {param}: {packed}'
+            if now == base and COMPRESSED_TYPE in known.get(base, ()):
+                return (f'{base} carries sensor_msgs/msg/CompressedImage, not Image; remap the {role} topic to the one '
+                        f'it compresses and set {param}: {packed}')
+            if now == sub and not known.get(sub) and IMAGE_TYPE in known.get(base, ()):
+                return f'nothing is published on {sub}, but raw images are on {base}; set {param}: raw'
+        return ''
+
     # -- episode ---------------------------------------------------------------------------------
     def _to_frame(self, paired: PairedFrame) -> Frame:
         t = self.topics
         rgb, depth, mask = paired.color, paired.depth, paired.mask
-        rgb = rgb if isinstance(rgb, np.ndarray) else images.color_to_rgb(rgb, t.color)
-        if depth is not None and not isinstance(depth, np.ndarray):
+        if isinstance(rgb, images.RawCompressed):
+            rgb = images.compressed_color_to_rgb(rgb, self.subscribed('color'))
+            if rgb.shape[0] * rgb.shape[1] > self._node_cfg.max_image_pixels:
+                raise InputError(f'a colour image of {rgb.shape[1]}x{rgb.shape[0]} px on {self.subscribed("color")} '
+                                 f'is more than max_image_pixels = {self._node_cfg.max_image_pixels}')
+        elif not isinstance(rgb, np.ndarray):
+            rgb = images.color_to_rgb(rgb, t.color)
+        if isinstance(depth, images.RawCompressed):
+            depth = images.compressed_depth_to_metres(depth, self.subscribed('depth'))
+        elif depth is not None and not isinstance(depth, np.ndarray):
             depth = images.depth_to_metres(depth, t.depth)
         if mask is not None and not isinstance(mask, np.ndarray):
             mask = images.mask_to_bool(mask, t.agent_mask)

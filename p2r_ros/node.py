@@ -23,7 +23,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rclpy.signals import SignalHandlerOptions
-from sensor_msgs.msg import CameraInfo, Image
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Float32
 from std_srvs.srv import Trigger
 
@@ -43,8 +43,13 @@ SERVICE_QUEUE_DEPTH = 1000
 STOP_ACK_S = 2.0  # at a signal, how long the episode's return may take to reach its subscribers
 RELIABLE = ReliabilityPolicy.RELIABLE
 #: Topics with their types and QoS, and services (documented in msg_docs/; relative or private names).
-SUBSCRIPTIONS = {'color/image_raw': 'sensor_msgs/msg/Image', 'depth/image_raw': 'sensor_msgs/msg/Image',
+_RAW_SUBSCRIPTIONS = {'color/image_raw': 'sensor_msgs/msg/Image', 'depth/image_raw': 'sensor_msgs/msg/Image',
                  'color/camera_info': 'sensor_msgs/msg/CameraInfo', 'agent_mask': 'sensor_msgs/msg/Image'}
+#: image_transport's compressed subtopics, subscribed instead of the raw topic where color_transport /
+#: depth_transport ask (the resolved, remapped raw topic plus the transport's name).
+COMPRESSED_SUBSCRIPTIONS = {'color/image_raw/compressed': 'sensor_msgs/msg/CompressedImage',
+                            'depth/image_raw/compressedDepth': 'sensor_msgs/msg/CompressedImage'}
+SUBSCRIPTIONS = {**_RAW_SUBSCRIPTIONS, **COMPRESSED_SUBSCRIPTIONS}
 PUBLICATIONS = {'~/reward': 'std_msgs/msg/Float32', '~/episode_return': 'std_msgs/msg/Float32',
                 '~/debug_image': 'sensor_msgs/msg/Image', '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray'}
 #: The colour camera's pose in the world (calibrated cameras; view_warp): latched, as a static transform is.
@@ -80,7 +85,7 @@ class RewardNode(Node):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
         values = {s.name: self.declare_parameter(s.name, s.default, descriptor(s)).value for s in ALL_SPECS.values()}
-        topics = CameraTopics(*(self.resolve_topic_name(name) for name in SUBSCRIPTIONS))
+        topics = CameraTopics(*(self.resolve_topic_name(name) for name in _RAW_SUBSCRIPTIONS))
         types = {'~/reward': Float32, '~/episode_return': Float32, '~/debug_image': Image,
                  '/diagnostics': DiagnosticArray}
         self._pubs = {name: self.create_publisher(types[name], name, QOS[name]) for name in PUBLICATIONS}
@@ -89,12 +94,10 @@ class RewardNode(Node):
         self.add_post_set_parameters_callback(self._apply_parameters)
         # Images arrive serialized (raw=True) and are read in place by the pipeline: rclpy's deserialisation
         # would copy every pixel buffer into Python objects on the executor thread.
-        self.create_subscription(Image, 'color/image_raw', functools.partial(self.pipeline.push, 'color'),
-                                 QOS['color/image_raw'], raw=True)
+        self._streams: dict[str, tuple[str, Any]] = {}  # role -> (topic subscribed, subscription)
+        self._follow_streams()
         self.create_subscription(CameraInfo, 'color/camera_info', self.pipeline.camera_info, QOS['color/camera_info'])
         self.create_subscription(TransformStamped, CAMERA_POSE, self.pipeline.camera_pose, QOS[CAMERA_POSE])
-        self._companions: dict[str, Any] = {}
-        self._follow_companions()
         for name, call in (('~/start_episode', self.pipeline.start_episode), ('~/end_episode', self.pipeline.end_episode)):
             self.create_service(Trigger, name, functools.partial(self._answer, call), qos_profile=QOS[name])
         self.create_timer(TICK_S, self._tick)
@@ -107,15 +110,27 @@ class RewardNode(Node):
         for note in self.pipeline.apply({p.name: p.value for p in params}):
             self.get_logger().info(note)
 
-    def _follow_companions(self) -> None:
-        """Subscribe to depth and agent_mask exactly while the pipeline pairs colour with them."""
-        for role, name in (('depth', 'depth/image_raw'), ('mask', 'agent_mask')):
-            wanted, sub = role in self.pipeline.companions, self._companions.get(role)
-            if wanted and sub is None:
-                self._companions[role] = self.create_subscription(
-                    Image, name, functools.partial(self.pipeline.push, role), QOS[name], raw=True)
-            elif not wanted and sub is not None:
-                self.destroy_subscription(self._companions.pop(role))
+    def _follow_streams(self) -> None:
+        """Subscribe to colour, and to depth and agent_mask exactly while the pipeline pairs colour with them, each
+        on the topic and in the type its transport says (raw: Image, read in place; compressed: CompressedImage)."""
+        for role, name in (('color', 'color/image_raw'), ('depth', 'depth/image_raw'), ('mask', 'agent_mask')):
+            wanted = role == 'color' or role in self.pipeline.companions
+            topic = self.pipeline.subscribed(role) if wanted else ''
+            have = self._streams.get(role)
+            if have is not None and have[0] != topic:
+                self.destroy_subscription(self._streams.pop(role)[1])
+                have = None
+            if wanted and have is None:
+                raw = topic == self.pipeline.topics.of(role)
+                sub = self.create_subscription(
+                    Image if raw else CompressedImage, name if raw else topic,
+                    functools.partial(self.pipeline.push if raw else self.pipeline.push_compressed, role),
+                    QOS[name], raw=True)
+                self._streams[role] = (topic, sub)
+
+    def topic_types(self) -> dict[str, list[str]]:
+        """The graph's topics and their types (the pipeline's hint where a camera publishes another transport)."""
+        return dict(self.get_topic_names_and_types())
 
     def _answer(self, call: Any, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         answer = call()
@@ -124,7 +139,7 @@ class RewardNode(Node):
 
     def _tick(self) -> None:
         diag = self.pipeline.tick()
-        self._follow_companions()
+        self._follow_streams()
         if diag is None:
             return
         status = DiagnosticStatus(level=_LEVELS[diag.level], name=f'{self.get_name()}: reward pipeline',

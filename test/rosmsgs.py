@@ -21,3 +21,13 @@ def camera_info(K: np.ndarray, h: int, w: int, stamp_ns: int) -> CameraInfo:
     msg = CameraInfo(height=h, width=w, k=[float(x) for x in K.ravel()])
     msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
     return msg
+
+
+def compressed(fmt: str, data: bytes, stamp_ns: int, frame_id: str = 'camera'):
+    """A sensor_msgs/CompressedImage (format and bytes from p2r_ros.io.transcode / images)."""
+    from sensor_msgs.msg import CompressedImage
+
+    msg = CompressedImage(format=fmt, data=bytes(data))
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    msg.header.frame_id = frame_id
+    return msg

@@ -439,3 +439,65 @@ def test_a_latched_camera_pose_published_before_the_node_starts_reaches_it(demo_
         calib.destroy_node()
         h.close()
         rclpy.try_shutdown(context=ctx)
+
+
+def test_a_compressed_camera_is_scored_like_its_raw_twin(demo_npz, rollout):
+    """jpeg colour on .../compressed and compressedDepth 16UC1 on .../compressedDepth, as a RealSense driver
+    publishes them: the same number of rewards as the raw stream, each near the raw one."""
+    from rosmsgs import compressed
+    from sensor_msgs.msg import CompressedImage
+
+    from p2r_ros.io.images import compressed_depth_message
+    from p2r_ros.io.transcode import jpeg_message
+
+    raw = Harness(demo_npz, point_dims='auto')
+    try:
+        _play(raw, rollout)
+        want = list(raw.rewards)
+    finally:
+        raw.close()
+    h = Harness(demo_npz, point_dims='auto', color_transport='compressed', depth_transport='compressedDepth')
+    try:
+        pub_rgb = h.peer.create_publisher(CompressedImage, CAMERA['color/image_raw'] + '/compressed', 10)
+        pub_depth = h.peer.create_publisher(CompressedImage, CAMERA['depth/image_raw'] + '/compressedDepth', 10)
+        r = h.call(h.start)
+        assert 'no frame received yet on /camera/color/image_raw/compressed' in r.message, r.message
+        for i, f in enumerate(rollout):
+            h.pub_info.publish(camera_info(f.K, *f.rgb.shape[:2], f.stamp_ns))
+            pub_rgb.publish(compressed(*jpeg_message(f.rgb, 95), f.stamp_ns, f.camera_frame))
+            pub_depth.publish(compressed(*compressed_depth_message(f.depth), f.stamp_ns, f.camera_frame))
+            h.spin_until(lambda: len(h.rewards) >= i + 1)
+        got = np.array(h.rewards)
+        assert len(got) == len(want) == len(rollout)
+        assert np.abs(got - np.array(want)).max() <= 0.01, (got, want)
+        diag = h.node.pipeline.diagnostics().values
+        assert diag['subscribed'] == '/camera/color/image_raw/compressed /camera/depth/image_raw/compressedDepth'
+    finally:
+        h.close()
+
+
+def test_a_camera_that_publishes_only_compressed_is_named_with_what_to_set(demo_npz, rollout):
+    from rosmsgs import compressed
+    from sensor_msgs.msg import CompressedImage
+
+    from p2r_ros.io.transcode import jpeg_message
+
+    h = Harness(demo_npz, point_dims='2d')
+    try:
+        pub = h.peer.create_publisher(CompressedImage, CAMERA['color/image_raw'] + '/compressed', 10)
+        f = rollout[0]
+        hint = 'a CompressedImage publisher is on /camera/color/image_raw/compressed; set color_transport: compressed'
+        h.spin_until(lambda: hint in h.node.pipeline.diagnostics().values['transport_hint'])
+        pub.publish(compressed(*jpeg_message(f.rgb), f.stamp_ns))
+        r = h.call(h.start)
+        assert r.success and 'no frame received yet on /camera/color/image_raw' in r.message and hint in r.message, \
+            r.message
+        assert h.node.pipeline.counters.frames_in == 0
+        assert all(x.successful for x in h.param_set(color_transport='compressed'))
+        h.spin_for(0.2)  # the node subscribes on its next tick
+        for g in rollout[1:4]:
+            pub.publish(compressed(*jpeg_message(g.rgb), g.stamp_ns))
+            h.spin_for(0.05)
+        h.spin_until(lambda: len(h.rewards) >= 1)
+    finally:
+        h.close()

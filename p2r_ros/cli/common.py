@@ -13,7 +13,7 @@ from typing import Any, Callable, NoReturn
 
 from p2r_ros.config import load_parameters_yaml, node_config, scorer_config, split_parameters
 from p2r_ros.errors import P2RError
-from p2r_ros.io.bag import CameraTopics
+from p2r_ros.io.bag import TRANSPORTS, CameraTopics
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -32,12 +32,16 @@ def add_topic_flags(p: argparse.ArgumentParser, prefix: str = '') -> None:
                    help=f'CameraInfo topic (default {d.camera_info})')
     p.add_argument(f'--{prefix}agent-mask-topic', default=d.agent_mask,
                    help=f'agent mask topic, "" for none (default {d.agent_mask})')
+    p.add_argument(f'--{prefix}transport', default=d.transport, choices=TRANSPORTS,
+                   help='where a bag has a camera stream raw and also as image_transport\'s <topic>/compressed '
+                        '(colour, jpeg/png) or <topic>/compressedDepth (depth): which one is read. auto (default): '
+                        'raw where there is raw, else the compressed one')
 
 
 def topics_from(args: argparse.Namespace, prefix: str = '') -> CameraTopics:
     g = lambda name: getattr(args, prefix + name)  # noqa: E731
     return CameraTopics(color=g('color_topic'), depth=g('depth_topic'), camera_info=g('camera_info_topic'),
-                     agent_mask=g('agent_mask_topic'))
+                        agent_mask=g('agent_mask_topic'), transport=getattr(args, prefix + 'transport', 'auto'))
 
 
 def add_config_flags(p: argparse.ArgumentParser) -> None:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Iterator, Sequence
 
@@ -32,14 +32,25 @@ TF_STATIC_TOPIC = '/tf_static'
 INFO_TYPE = 'sensor_msgs/msg/CameraInfo'
 
 
+#: Which of a camera stream's transports a bag reader reads where the bag has both: ``auto`` (raw where there is
+#: raw), ``raw`` or ``compressed`` (image_transport's ``<topic>/compressed`` and ``<topic>/compressedDepth``).
+TRANSPORTS = ('auto', 'raw', 'compressed')
+#: image_transport's subtopic of a compressed stream, by pairing role.
+COMPRESSED_SUBTOPIC = {'color': 'compressed', 'depth': 'compressedDepth', 'mask': 'compressed'}
+
+
 @dataclass(frozen=True)
 class CameraTopics:
-    """Topic names of a camera: in a bag ("" turns an optional one off), or live (as resolved, for messages)."""
+    """Topic names of a camera: in a bag ("" turns an optional one off), or live (as resolved, for messages).
+
+    ``transport`` (bags): where a stream is in the bag raw and compressed too, which one is read (:data:`TRANSPORTS`).
+    """
 
     color: str = '/camera/color/image_raw'
     depth: str = '/camera/depth/image_raw'
     camera_info: str = '/camera/color/camera_info'
     agent_mask: str = '/camera/agent_mask'
+    transport: str = 'auto'
 
     def of(self, role: str) -> str:
         """The topic of a pairing role: 'color', 'depth', 'mask' or 'info'."""
@@ -233,6 +244,7 @@ class BagFrameReader:
         self.frame_count = 0
         #: True when the bag ended mid-record (a recording cut short): :meth:`frames` gave what came before.
         self.truncated = False
+        self._paired = {'depth': 0, 'mask': 0}  # frames that got each companion
 
     def __enter__(self) -> BagFrameReader:
         self.open()
@@ -276,6 +288,18 @@ class BagFrameReader:
     def _connections(self, topic: str) -> list[Any]:
         return [c for c in self._reader.connections if c.topic == topic]
 
+    def _stream(self, role: str) -> tuple[str, list[Any]]:
+        """The topic and connections of a camera stream: its topic as given, or image_transport's compressed
+        subtopic of it (``<topic>/compressed``, ``<topic>/compressedDepth``), as ``topics.transport`` prefers."""
+        topic = self.topics.of(role)
+        raw = self._connections(topic)
+        sub = f'{topic.rstrip("/")}/{COMPRESSED_SUBTOPIC[role]}'
+        packed = [c for c in self._connections(sub) if c.msgtype == COMPRESSED_TYPE]
+        pick = self.topics.transport
+        if pick == 'raw' or not packed or (pick == 'auto' and raw):
+            return topic, raw
+        return sub, packed
+
     @property
     def topic_names(self) -> list[str]:
         return sorted({c.topic for c in self._reader.connections})
@@ -284,17 +308,20 @@ class BagFrameReader:
         """Yield paired frames in colour-stamp order."""
         if self._reader is None:
             self.open()
-        t = self.topics
-        color = self._connections(t.color)
+        given = self.topics
+        color_topic, color = self._stream('color')
         if not color:
-            msg = (f'bag {self.path} has no topic {t.color}; its topics are {", ".join(self.topic_names) or "none"}. '
-                   'Pass the colour topic with --color-topic')
+            sub = '' if given.transport == 'raw' else f' (nor {color_topic.rstrip("/")}/compressed)'
+            msg = (f'bag {self.path} has no topic {given.color}{sub}; its topics are '
+                   f'{", ".join(self.topic_names) or "none"}. Pass the colour topic with --color-topic')
             raise BagError(msg)
+        depth_topic, depth = self._stream('depth') if self.use_depth else (given.depth, [])
+        # From here on the topics are those read (messages and problems name them).
+        self.topics = t = replace(given, color=color_topic, depth=depth_topic)
         if color[0].msgtype not in (IMAGE_TYPE, COMPRESSED_TYPE):
             msg = f'bag {self.path}: topic {t.color} is {color[0].msgtype}, expected sensor_msgs/msg/Image or CompressedImage'
             raise BagError(msg)
         wanted = list(color)
-        depth = self._connections(t.depth) if self.use_depth else []
         mask = self._connections(t.agent_mask) if self.use_mask else []
         info = self._connections(t.camera_info) if t.camera_info else []
         if self.use_depth and not depth:
@@ -350,6 +377,18 @@ class BagFrameReader:
                           f'({type(err).__name__}: {err}); the frames before the cut are read, the rest is lost')
         for paired in pairer.flush():
             yield self._frame(paired)
+        self._none_had(('depth', depth), ('mask', mask))
+
+    def _none_had(self, *streams: tuple[str, list[Any]]) -> None:
+        """Where a stream was read but no frame got it, say so (not that "some frames" lack it)."""
+        t, tol = self.topics, self.tolerance_ns
+        for role, conns in streams:
+            if not conns or not self.frame_count or self._paired[role]:
+                continue
+            some = f'bag {self.path}: some frames on {t.color} have no {role} within {tol / 1e9:.3f} s on {t.of(role)}'
+            self.problems = [p for p in self.problems if p != some]
+            self._problem(f'no frame on {t.color} has {role}: no message on {t.of(role)} could be paired with one '
+                          f'(within {tol / 1e9:.3f} s)')
 
     def _transforms(self) -> list[tuple[str, str, np.ndarray]]:
         """The ``(parent, child, parent_T_child)`` edges on :attr:`tf_topic` (read ahead of the frames)."""
@@ -395,8 +434,10 @@ class BagFrameReader:
             return (images.compressed_color_to_rgb(msg, conn.topic) if compressed
                     else images.color_to_rgb(msg, conn.topic))
         if role == 'depth':
-            return (images.compressed_to_array(msg, conn.topic).astype(np.float32) / 1000.0 if compressed
-                    else images.depth_to_metres(msg, conn.topic))
+            if compressed:
+                return images.compressed_depth_to_metres(msg, conn.topic) if images.is_compressed_depth(msg) \
+                    else images.compressed_to_array(msg, conn.topic).astype(np.float32) / 1000.0
+            return images.depth_to_metres(msg, conn.topic)
         if role == 'mask':
             return (images.compressed_to_array(msg, conn.topic) > 0 if compressed
                     else images.mask_to_bool(msg, conn.topic))
@@ -423,6 +464,7 @@ class BagFrameReader:
                 self._problem(f'{topic} is {arr.shape[1]}x{arr.shape[0]} px but {t.color} is '
                               f'{rgb.shape[1]}x{rgb.shape[0]} px; {role} is dropped for those frames')
                 continue
+            self._paired[role] += 1
             if role == 'depth':
                 frame.depth = arr
             else:

@@ -109,12 +109,108 @@ def mask_to_bool(msg: Any, what: str = 'agent mask') -> np.ndarray:
     return arr > 0
 
 
+#: compressed_depth_image_transport's ConfigHeader before the PNG: the format (int32, 0 = INV_DEPTH) and its two
+#: quantization parameters depthQuantA, depthQuantB (float32), little-endian as the publishing machine wrote them.
+COMPRESSED_DEPTH_HEADER = struct.Struct('<iff')
+
+
+def is_compressed_depth(msg: Any) -> bool:
+    """Whether a CompressedImage is compressed_depth_image_transport's (its format names ``compressedDepth``)."""
+    return 'compresseddepth' in str(msg.format).lower()
+
+
+def _compressed_depth_parts(msg: Any, what: str) -> tuple[str, float, float, np.ndarray]:
+    """The encoding, depthQuantA, depthQuantB and the PNG bytes of a compressedDepth message."""
+    fmt = str(msg.format)
+    encoding, _, tail = fmt.partition(';')
+    encoding, tail = encoding.strip(), tail.strip().lower()
+    if 'rvl' in tail:
+        msg_ = (f'{what} uses compressedDepth rvl ({fmt!r}), which is not supported; set the publisher\'s '
+                'compressedDepth format parameter to png')
+        raise InputError(msg_)
+    if tail not in ('', 'compresseddepth', 'compresseddepth png'):
+        msg_ = f'{what} has an unknown compressedDepth format {fmt!r}; expected "16UC1; compressedDepth png" or "32FC1; ..."'
+        raise InputError(msg_)
+    if encoding not in DEPTH_ENCODINGS:
+        msg_ = f'{what} ({fmt!r}) holds {encoding!r} depth; compressedDepth carries 16UC1 (mm) or 32FC1 (m)'
+        raise InputError(msg_)
+    data = np.frombuffer(memoryview(msg.data), dtype=np.uint8)
+    n = COMPRESSED_DEPTH_HEADER.size
+    if data.size <= n:
+        msg_ = (f'{what} ({fmt!r}) holds {data.size} bytes, no more than its {n}-byte header; the message is '
+                'truncated')
+        raise InputError(msg_)
+    _, qa, qb = COMPRESSED_DEPTH_HEADER.unpack_from(data)
+    return encoding, float(qa), float(qb), data[n:]
+
+
+def compressed_depth_to_metres(msg: Any, what: str = 'compressed depth image') -> np.ndarray:
+    """A compressed_depth_image_transport message (``16UC1; compressedDepth png`` or ``32FC1; ...``) to
+    ``(H, W) float32`` metres, decoded as that plugin decodes it.
+
+    16UC1: a 16-bit PNG of millimetres behind the 12-byte header (0: no return). 32FC1: a 16-bit PNG of quantized
+    inverse depth ``q = depthQuantA / z + depthQuantB``, so ``z = depthQuantA / (q - depthQuantB)`` (0: NaN).
+    """
+    encoding, qa, qb, png = _compressed_depth_parts(msg, what)
+    img = cv2.imdecode(png, cv2.IMREAD_UNCHANGED)
+    if img is None or img.ndim != 2 or img.dtype != np.uint16:
+        got = 'nothing' if img is None else f'a {img.dtype} image of shape {img.shape}'
+        msg_ = f'{what} ({msg.format!r}): the data after the header is not a 16-bit one-channel PNG (decoded to {got})'
+        raise InputError(msg_)
+    if encoding != '32FC1':
+        out = img.astype(np.float32)
+        out /= 1000.0
+        return out
+    if not (np.isfinite(qa) and np.isfinite(qb) and qa > 0):
+        msg_ = f'{what} ({msg.format!r}) has a malformed header (depthQuantA {qa}, depthQuantB {qb})'
+        raise InputError(msg_)
+    q = img.astype(np.float32)
+    with np.errstate(divide='ignore', invalid='ignore'):
+        out = np.where(img > 0, np.float32(qa) / (q - np.float32(qb)), np.float32(np.nan)).astype(np.float32)
+    return out
+
+
+def compressed_depth_message(depth: np.ndarray, encoding: str = '16UC1', *, depth_max: float = 10.0,
+                             depth_quantization: float = 100.0, png_level: int = 1) -> tuple[str, bytes]:
+    """``(format, data)`` of the CompressedImage that compressed_depth_image_transport publishes for ``depth``.
+
+    ``depth``: ``(H, W)`` metres (float; NaN, 0 or beyond ``depth_max``: no return), or uint16 millimetres for
+    16UC1. ``depth_max`` and ``depth_quantization`` are the plugin's parameters of those names (defaults 10 m and
+    100). For tests, bags and the simulator; the node only decodes.
+    """
+    d = np.asarray(depth)
+    params = [cv2.IMWRITE_PNG_COMPRESSION, int(png_level)]
+    if encoding == '16UC1':
+        if d.dtype == np.uint16:
+            mm = d.copy()
+        else:
+            mm = np.rint(np.nan_to_num(np.asarray(d, np.float64) * 1000.0, nan=0.0, posinf=0.0, neginf=0.0))
+            mm = np.where((mm < 0) | (mm > 65535), 0, mm).astype(np.uint16)
+        mm[mm > np.uint16(depth_max * 1000.0)] = 0
+        qa = qb = 0.0
+        img = mm
+    elif encoding == '32FC1':
+        qa = float(np.float32(depth_quantization * (depth_quantization + 1.0)))
+        qb = float(np.float32(1.0 - qa / depth_max))
+        z = np.asarray(d, np.float32)
+        with np.errstate(divide='ignore', invalid='ignore'):
+            inv = np.float32(qa) / z + np.float32(qb)
+        ok = (z > 0) & (z < depth_max) & np.isfinite(inv)
+        img = np.where(ok, np.clip(inv, 0, 65535), 0).astype(np.uint16)  # truncated, as the C++ cast does
+    else:
+        raise InputError(f'compressedDepth encodes 16UC1 or 32FC1, not {encoding!r}')
+    good, png = cv2.imencode('.png', img, params)
+    if not good:
+        raise InputError('the depth image could not be encoded as PNG')
+    return f'{encoding}; compressedDepth png', COMPRESSED_DEPTH_HEADER.pack(0, qa, qb) + png.tobytes()
+
+
 def compressed_to_array(msg: Any, what: str = 'compressed image') -> np.ndarray:
     """sensor_msgs/CompressedImage (jpeg/png) to ``(H, W, 3) uint8`` RGB or ``(H, W)`` for mono/16-bit."""
     data = np.frombuffer(memoryview(msg.data), dtype=np.uint8)
-    fmt = str(msg.format).lower()
-    if 'compresseddepth' in fmt:
-        msg_ = f'{what} uses compressedDepth ({msg.format!r}), which is not supported; record raw depth'
+    if is_compressed_depth(msg):
+        msg_ = (f'{what} is compressedDepth ({msg.format!r}), a depth image; it is read on the depth topic '
+                '(depth_transport compressedDepth)')
         raise InputError(msg_)
     img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
     if img is None:
@@ -206,6 +302,65 @@ class RawImage:
     data: memoryview
 
 
+@dataclass
+class RawCompressed:
+    """A sensor_msgs/CompressedImage read straight from its CDR bytes (``data`` is a view, not a copy): what the
+    converters above read (``format``, ``data``) plus ``stamp_ns``, ``frame_id`` and the image's ``height`` and
+    ``width`` read from the PNG or JPEG header (0 where the header does not say)."""
+
+    stamp_ns: int
+    frame_id: str
+    format: str
+    data: memoryview
+    height: int = 0
+    width: int = 0
+
+
+def _cdr_reader(buf: bytes | memoryview, what: str, msgtype: str) -> tuple[memoryview, Any]:
+    """A CDR message's bytes and a reader of its fields in order (``uint32()``, ``string()``, ``octet()``,
+    ``need(k)``, ``pos``)."""
+    mv = memoryview(buf).cast('B')
+    n = len(mv)
+    if n < 4 or mv[0] != 0 or mv[1] not in (0, 1):
+        msg = f'{what}: not a plain-CDR serialized {msgtype} (encapsulation {bytes(mv[:4]).hex()})'
+        raise InputError(msg)
+    u32 = struct.Struct(('<' if mv[1] == 1 else '>') + 'I')
+
+    class Reader:
+        pos = 4  # CDR alignment counts from after the 4-byte encapsulation header
+
+        def need(self, k: int) -> None:
+            if self.pos + k > n:
+                raise InputError(f'{what}: serialized {msgtype} ends after {n} bytes; the message is truncated')
+
+        def uint32(self) -> int:
+            self.pos += (-(self.pos - 4)) % 4
+            self.need(4)
+            v = u32.unpack_from(mv, self.pos)[0]
+            self.pos += 4
+            return v
+
+        def string(self) -> str:
+            k = self.uint32()
+            self.need(k)
+            s = bytes(mv[self.pos:self.pos + k]).split(b'\0', 1)[0].decode('utf-8', 'replace')
+            self.pos += k
+            return s
+
+        def octet(self) -> int:
+            self.need(1)
+            self.pos += 1
+            return mv[self.pos - 1]
+
+    return mv, Reader()
+
+
+def _stamp(r: Any) -> int:
+    sec = r.uint32()
+    sec = sec - (1 << 32) if sec >= 1 << 31 else sec  # int32
+    return sec * 1_000_000_000 + r.uint32()
+
+
 def image_from_cdr(buf: bytes | memoryview, what: str = 'image') -> RawImage:
     """Parse a serialized ``sensor_msgs/msg/Image`` (plain CDR, either byte order) without copying its pixels.
 
@@ -215,46 +370,69 @@ def image_from_cdr(buf: bytes | memoryview, what: str = 'image') -> RawImage:
     Raises:
         InputError: the bytes are not a complete CDR Image.
     """
-    mv = memoryview(buf).cast('B')
-    n = len(mv)
-    if n < 4 or mv[0] != 0 or mv[1] not in (0, 1):
-        msg = f'{what}: not a plain-CDR serialized sensor_msgs/Image (encapsulation {bytes(mv[:4]).hex()})'
-        raise InputError(msg)
-    end = '<' if mv[1] == 1 else '>'
-    u32 = struct.Struct(end + 'I')
-    pos = 4  # CDR alignment counts from after the 4-byte encapsulation header
+    mv, r = _cdr_reader(buf, what, 'sensor_msgs/Image')
+    stamp_ns = _stamp(r)
+    frame_id = r.string()
+    height, width = r.uint32(), r.uint32()
+    encoding = r.string()
+    is_bigendian = r.octet()
+    step = r.uint32()
+    size = r.uint32()
+    r.need(size)
+    return RawImage(stamp_ns=stamp_ns, frame_id=frame_id, height=height, width=width, encoding=encoding,
+                    is_bigendian=is_bigendian, step=step, data=mv[r.pos:r.pos + size])
 
-    def need(k: int) -> None:
-        if pos + k > n:
-            raise InputError(f'{what}: serialized Image ends after {n} bytes; the message is truncated')
 
-    def uint32() -> int:
-        nonlocal pos
-        pos += (-(pos - 4)) % 4
-        need(4)
-        v = u32.unpack_from(mv, pos)[0]
-        pos += 4
-        return v
+def compressed_from_cdr(buf: bytes | memoryview, what: str = 'compressed image') -> RawCompressed:
+    """Parse a serialized ``sensor_msgs/msg/CompressedImage`` without copying or decoding its data; its size comes
+    from the PNG or JPEG header (for compressedDepth, the PNG's behind the 12-byte header)."""
+    mv, r = _cdr_reader(buf, what, 'sensor_msgs/CompressedImage')
+    stamp_ns = _stamp(r)
+    frame_id = r.string()
+    fmt = r.string()
+    size = r.uint32()
+    r.need(size)
+    data = mv[r.pos:r.pos + size]
+    skip = COMPRESSED_DEPTH_HEADER.size if 'compresseddepth' in fmt.lower() else 0
+    h, w = encoded_size(data[skip:])
+    return RawCompressed(stamp_ns=stamp_ns, frame_id=frame_id, format=fmt, data=data, height=h, width=w)
 
-    def string() -> str:
-        nonlocal pos
-        k = uint32()
-        need(k)
-        s = bytes(mv[pos:pos + k]).split(b'\0', 1)[0].decode('utf-8', 'replace')
-        pos += k
-        return s
 
-    sec = uint32()
-    sec = sec - (1 << 32) if sec >= 1 << 31 else sec  # int32
-    nanosec = uint32()
-    frame_id = string()
-    height, width = uint32(), uint32()
-    encoding = string()
-    need(1)
-    is_bigendian = mv[pos]
-    pos += 1
-    step = uint32()
-    size = uint32()
-    need(size)
-    return RawImage(stamp_ns=sec * 1_000_000_000 + nanosec, frame_id=frame_id, height=height, width=width,
-                    encoding=encoding, is_bigendian=is_bigendian, step=step, data=mv[pos:pos + size])
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def encoded_size(data: bytes | memoryview) -> tuple[int, int]:
+    """``(height, width)`` of a PNG or JPEG from its header (the JPEG's frame marker), ``(0, 0)`` where it does not
+    say; nothing is decoded."""
+    b = memoryview(data).cast('B')
+    if len(b) >= 24 and bytes(b[:8]) == b'\x89PNG\r\n\x1a\n' and bytes(b[12:16]) == b'IHDR':
+        w, h = struct.unpack_from('>II', b, 16)
+        return int(h), int(w)
+    if len(b) < 4 or b[0] != 0xFF or b[1] != 0xD8:
+        return 0, 0
+    i = 2
+    while i + 9 <= len(b):
+        if b[i] != 0xFF:
+            return 0, 0
+        marker = b[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in _JPEG_SOF:
+            h, w = struct.unpack_from('>HH', b, i + 5)
+            return int(h), int(w)
+        i += 2 + struct.unpack_from('>H', b, i + 2)[0]
+    return 0, 0
+
+
+def compressed_message(msg: Any, what: str = 'compressed image') -> RawCompressed:
+    """A CompressedImage message object (rclpy's or rosbags') as a :class:`RawCompressed`."""
+    header = getattr(msg, 'header', None)
+    if header is None or not hasattr(msg, 'format') or not hasattr(msg, 'data'):
+        raise InputError(f'{what}: not a sensor_msgs/CompressedImage (it has no header, format or data)')
+    data = memoryview(bytes(msg.data) if not isinstance(msg.data, (bytes, bytearray, memoryview, np.ndarray))
+                      else msg.data).cast('B')
+    skip = COMPRESSED_DEPTH_HEADER.size if 'compresseddepth' in str(msg.format).lower() else 0
+    h, w = encoded_size(data[skip:])
+    return RawCompressed(stamp_ns=int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec),
+                         frame_id=str(header.frame_id), format=str(msg.format), data=data, height=h, width=w)

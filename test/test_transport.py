@@ -1,0 +1,167 @@
+"""Compressed image transports: the compressedDepth codec, and bags that hold compressed colour and depth."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from conftest import BAGS
+
+from p2r_ros.errors import BagError, InputError
+from p2r_ros.io import images
+from p2r_ros.io.bag import CameraTopics, read_frames
+from p2r_ros.io.transcode import compress_bag
+
+
+def _msg(fmt: str, data: bytes) -> SimpleNamespace:
+    return SimpleNamespace(format=fmt, data=data)
+
+
+def _depth_scene(seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    z = rng.uniform(0.3, 9.5, (48, 64)).astype(np.float32)
+    z[0, :5] = np.nan
+    z[1, :5] = 0.0
+    z[2, :5] = 12.0  # beyond depth_max: no return
+    return z
+
+
+def test_compressed_depth_16uc1_round_trip_is_exact_in_millimetres():
+    z = _depth_scene()
+    fmt, data = images.compressed_depth_message(z, '16UC1')
+    assert fmt == '16UC1; compressedDepth png'
+    back = images.compressed_depth_to_metres(_msg(fmt, data))
+    mm = np.rint(np.nan_to_num(z, nan=0.0) * 1000.0)
+    mm[mm > 10000] = 0
+    np.testing.assert_array_equal(np.rint(back * 1000.0), mm)
+    # The plugin's older format string (no codec named) is the same PNG.
+    np.testing.assert_array_equal(images.compressed_depth_to_metres(_msg('16UC1; compressedDepth', data)), back)
+
+
+def test_compressed_depth_32fc1_round_trip_stays_within_the_quantization():
+    z = _depth_scene(1)
+    fmt, data = images.compressed_depth_message(z, '32FC1', depth_max=10.0, depth_quantization=100.0)
+    back = images.compressed_depth_to_metres(_msg(fmt, data))
+    valid = np.isfinite(z) & (z > 0) & (z < 10.0)
+    qa = 100.0 * 101.0
+    # One step of the truncated inverse depth is z^2 / depthQuantA metres; decoding never comes out nearer.
+    err = back[valid] - z[valid]
+    assert np.all(err >= -1e-5 * z[valid]) and np.all(err <= z[valid] ** 2 / qa * 1.001 + 1e-6), err.max()
+    assert np.isnan(back[~valid]).all()
+
+
+@pytest.mark.parametrize('fmt, data, reason', [
+    ('16UC1; compressedDepth png', b'\0' * 12, 'truncated'),
+    ('16UC1; compressedDepth png', b'\0' * 12 + b'not a png', 'not a 16-bit'),
+    ('32FC1; compressedDepth png', b'', 'truncated'),
+    ('16UC1; compressedDepth rvl', b'\0' * 40, 'rvl'),
+    ('rgb8; compressedDepth png', b'\0' * 40, "'rgb8' depth"),
+    ('16UC1; compressedDepth zstd', b'\0' * 40, 'unknown compressedDepth format'),
+])
+def test_malformed_compressed_depth_is_refused_with_a_reason(fmt, data, reason):
+    with pytest.raises(InputError, match=reason):
+        images.compressed_depth_to_metres(_msg(fmt, data), 'depth')
+
+
+def test_a_32fc1_header_without_quantization_is_refused():
+    fmt, data = images.compressed_depth_message(_depth_scene(), '32FC1')
+    broken = images.COMPRESSED_DEPTH_HEADER.pack(0, 0.0, 0.0) + data[images.COMPRESSED_DEPTH_HEADER.size:]
+    with pytest.raises(InputError, match='malformed header'):
+        images.compressed_depth_to_metres(_msg(fmt, broken))
+
+
+@pytest.fixture(scope='module')
+def twins(tmp_path_factory):
+    """``bags/drawer-open-v3/rollout_000`` and its compressed twin (jpeg colour, 16UC1 compressedDepth), and a
+    bag that holds both."""
+    d = tmp_path_factory.mktemp('transport')
+    raw = BAGS / 'drawer-open-v3' / 'rollout_000'
+    return SimpleNamespace(raw=raw, packed=compress_bag(raw, d / 'packed'),
+                           both=compress_bag(raw, d / 'both', keep_raw=True))
+
+
+def _read(path: Path, **kw):
+    from p2r_ros.io.bag import BagFrameReader
+
+    with BagFrameReader(path, CameraTopics(**kw)) as reader:
+        frames = list(reader.frames())
+    return frames, reader.problems, reader.topics
+
+
+def test_a_compressed_bag_is_read_from_its_subtopics_with_the_same_depth(twins):
+    raw, raw_problems, _ = _read(twins.raw)
+    packed, problems, topics = _read(twins.packed)
+    assert topics.color == '/camera/color/image_raw/compressed'
+    assert topics.depth == '/camera/depth/image_raw/compressedDepth'
+    assert problems == raw_problems
+    assert len(packed) == len(raw) == 51
+    for a, b in zip(raw, packed):
+        assert b.depth is not None and b.K is not None
+        np.testing.assert_array_equal(np.nan_to_num(a.depth), np.nan_to_num(b.depth))
+        assert np.abs(a.rgb.astype(int) - b.rgb.astype(int)).mean() < 4.0  # jpeg at quality 90
+
+
+def test_transport_chooses_where_a_bag_has_both(twins):
+    assert _read(twins.both)[2].color == '/camera/color/image_raw'
+    assert _read(twins.both, transport='compressed')[2].depth == '/camera/depth/image_raw/compressedDepth'
+    with pytest.raises(BagError, match='no topic /camera/color/image_raw;'):
+        _read(twins.packed, transport='raw')
+
+
+def _with_rvl_depth(src: Path, dst: Path) -> Path:
+    """``src`` with its compressedDepth messages relabelled as rvl (a codec the reader refuses)."""
+    from rosbags.highlevel import AnyReader
+
+    from p2r_ros.io.bag import open_writer, typestore
+
+    ts = typestore()
+    with open_writer(dst) as writer, AnyReader([src], default_typestore=ts) as reader:
+        conns = {c.id: writer.add_connection(c.topic, c.msgtype, typestore=ts) for c in reader.connections}
+        for c, t, raw in reader.messages():
+            if c.topic.endswith('compressedDepth'):
+                msg = reader.deserialize(raw, c.msgtype)
+                msg.format = '16UC1; compressedDepth rvl'
+                raw = ts.serialize_cdr(msg, c.msgtype)
+            writer.write(conns[c.id], t, raw)
+    return dst
+
+
+def test_depth_that_never_decodes_says_why_and_that_no_frame_has_it(tmp_path, twins):
+    """Every depth message unusable: the problems give the reason, and say that no frame has depth (not that
+    "some frames" lack it)."""
+    frames, problems, _ = _read(_with_rvl_depth(twins.packed, tmp_path / 'rvl'))
+    assert len(frames) == 51 and all(f.depth is None for f in frames)
+    assert any('compressedDepth rvl' in p and 'png' in p for p in problems), problems
+    assert any('no frame on /camera/color/image_raw/compressed has depth' in p for p in problems), problems
+    assert not any('some frames' in p and 'depth' in p for p in problems), problems
+
+
+def _rewards(out: Path) -> dict[str, list[float]]:
+    rows: dict[str, list[float]] = {}
+    with (out / 'rewards.csv').open() as fh:
+        for row in csv.DictReader(fh):
+            rows.setdefault(row['episode'], []).append(float(row['reward']))
+    return rows
+
+
+@pytest.mark.slow
+def test_compressed_twins_rescore_near_the_raw_rewards_and_rank_the_same(tmp_path, demo_npz):
+    """jpeg at quality 90 moves a return by 1 to 3 % on these 128 px bags (docs/transports.md): the points' matches
+    and tracks see other pixels. The success still ranks above the failure."""
+    from p2r_ros.cli.rescore import main
+
+    raw = [BAGS / 'drawer-open-v3' / r for r in ('rollout_000', 'rollout_003')]
+    packed = [compress_bag(b, tmp_path / b.name) for b in raw]
+    for name, bags in (('raw', raw), ('packed', packed)):
+        assert main(['--demo', str(demo_npz), '--out', str(tmp_path / f'out_{name}'), *map(str, bags), '--no-plots',
+                     '--set', 'point_dims=auto']) == 0
+    a, b = _rewards(tmp_path / 'out_raw'), _rewards(tmp_path / 'out_packed')
+    assert sorted(a) == sorted(b) == ['rollout_000', 'rollout_003']
+    for ep in a:
+        ra, rb = np.array(a[ep]), np.array(b[ep])
+        assert len(ra) == len(rb) == 51
+        assert abs(rb.mean() - ra.mean()) <= 0.05 * abs(ra.mean()), (ep, ra.mean(), rb.mean())
+    assert np.mean(b['rollout_000']) > np.mean(b['rollout_003'])
