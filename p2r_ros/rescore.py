@@ -39,13 +39,14 @@ from typing import Any, Callable, Iterable, Iterator, Sequence
 import numpy as np
 
 from p2r_ros import __version__
+from p2r_ros.core.reward import value_order_correlation
 from p2r_ros.errors import OutputError, P2RError
 from p2r_ros.io import atomic
 from p2r_ros.io.bag import CameraTopics
 from p2r_ros.io.sync import DEFAULT_TOLERANCE_S
 
 REWARDS_HEADER = ['episode', 'step', 'stamp_ns', 'reward']
-SUMMARY_HEADER = ['episode', 'path', 'dims', 'frames', 'return', 'rank']
+SUMMARY_HEADER = ['episode', 'path', 'dims', 'frames', 'return', 'rank', 'voc']
 #: What a run writes when it ends (removed when it starts), and where its per-episode parts go.
 FINAL_OUTPUTS = ('rewards.csv', 'summary.csv', 'top_k.txt', 'errors.json', 'plots/rewards.png')
 RECORDS, PARTIAL_BAGS = 'records', 'bags/.partial'
@@ -338,7 +339,9 @@ def write_summary(out: Path, results: Sequence[EpisodeResult], top_k: int | None
     w = csv.writer(buf, lineterminator='\n')
     w.writerow(header)
     for r in ranked:
-        row = [r.episode, r.path, r.dims, r.frames, repr(float(r.episode_return)), r.rank]
+        voc = value_order_correlation(np.asarray(r.rewards))
+        row = [r.episode, r.path, r.dims, r.frames, repr(float(r.episode_return)), r.rank,
+               '' if np.isnan(voc) else f'{voc:.4f}']
         if has_sim:
             row += ['' if r.sim_return is None else repr(r.sim_return), '' if r.sim_success is None else r.sim_success]
         w.writerow(row)

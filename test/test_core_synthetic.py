@@ -288,3 +288,18 @@ def test_depth_occlusion_passes_frames_without_depth_through():
     b, vb = track_sequence(make_tracker(scorer_config(depth_occlusion=True)), no_depth, seeds)
     np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(va, vb)
+
+
+def test_value_order_correlation_is_spearman_with_time():
+    from scipy.stats import spearmanr
+
+    from p2r_ros.core.reward import value_order_correlation
+
+    assert value_order_correlation(np.arange(10.0)) == pytest.approx(1.0)
+    assert value_order_correlation(-np.arange(10.0)) == pytest.approx(-1.0)
+    r = np.random.default_rng(0).normal(size=40).round(1)  # ties
+    assert value_order_correlation(r) == pytest.approx(spearmanr(r, np.arange(40)).statistic)
+    r[[3, 7]] = np.nan
+    keep = np.isfinite(r)
+    assert value_order_correlation(r) == pytest.approx(spearmanr(r[keep], np.flatnonzero(keep)).statistic)
+    assert np.isnan(value_order_correlation(np.ones(5))) and np.isnan(value_order_correlation([1.0, 2.0]))

@@ -224,3 +224,32 @@ def episode_return(rewards: np.ndarray) -> float:
     if r.size == 0:
         return float('nan')
     return float(np.nansum(r) / r.size)
+
+
+def _average_ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks ``0 .. n-1`` of ``x``, ties sharing their mean rank."""
+    order = np.argsort(x, kind='stable')
+    ranks = np.empty(len(x), np.float64)
+    sx = x[order]
+    start = 0
+    for end in range(1, len(x) + 1):
+        if end == len(x) or sx[end] != sx[start]:
+            ranks[order[start:end]] = (start + end - 1) / 2.0
+            start = end
+    return ranks
+
+
+def value_order_correlation(rewards: np.ndarray) -> float:
+    """GVL's Value-Order Correlation: the Spearman correlation of an episode's rewards with their order in time.
+
+    1 where the reward rises with every step, -1 where it falls; a check of a reward curve that needs no ground
+    truth (GVL, Ma et al. 2024). NaN rewards are left out; NaN with fewer than 3 finite rewards or a constant curve.
+    """
+    r = np.asarray(rewards, np.float64)
+    t = np.flatnonzero(np.isfinite(r)).astype(np.float64)
+    r = r[np.isfinite(r)]
+    if len(r) < 3 or np.all(r == r[0]):
+        return float('nan')
+    a, b = _average_ranks(r), _average_ranks(t)
+    a, b = a - a.mean(), b - b.mean()
+    return float((a * b).sum() / np.sqrt((a * a).sum() * (b * b).sum()))
