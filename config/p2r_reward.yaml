@@ -26,6 +26,7 @@
     depth_tolerance_m: 0.005
     depth_tolerance_fraction: 0.005
     agent_occlusion: false
+    undistort: true
     depth_occlusion: false
     depth_occlusion_m: 0.03
     depth_occlusion_fraction: 0.02
@@ -62,6 +63,7 @@
     demo_depth_topic: "/camera/depth/image_raw"
     demo_camera_info_topic: "/camera/color/camera_info"
     demo_agent_mask_topic: "/camera/agent_mask"
+    camera: ""
     color_transport: "raw"
     depth_transport: "raw"
     use_depth: true

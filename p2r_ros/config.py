@@ -23,6 +23,7 @@ from p2r_ros.core.reward import REWARD_CLASSES
 from p2r_ros.core.track import tracker_names
 from p2r_ros.errors import ConfigError
 from p2r_ros.io.bag import CameraTopics
+from p2r_ros.io.presets import CAMERA_CHOICES
 from p2r_ros.io.sync import DEFAULT_TOLERANCE_S
 
 TRACKERS = tracker_names()
@@ -154,6 +155,9 @@ SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
               low=0.0, high=1.0),
     ParamSpec('agent_occlusion', False, 'The LK tracker hides points on or near the agent mask and moves them '
               'with their neighbours (measured worse on the benchmark, so off by default).'),
+    ParamSpec('undistort', True, 'Remove the lens distortion that camera_info gives (plumb_bob, rational_polynomial, '
+              'equidistant) from every frame, colour, depth and mask, before it is scored, as image_proc\'s rectify '
+              'does (K stays); an unknown model with non-zero coefficients is refused.'),
     ParamSpec('depth_occlusion', False, 'With depth: a tracked point whose surface is suddenly nearer the camera (an '
               'arm passing over it) is hidden and held where it was, instead of dragged along.'),
     ParamSpec('depth_occlusion_m', 0.03, 'depth_occlusion: a surface this much nearer than the point (plus '
@@ -224,6 +228,9 @@ NODE_PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec('demo_depth_topic', _BAG.depth, 'Depth topic when demo_path is a bag ("" for none).'),
     ParamSpec('demo_camera_info_topic', _BAG.camera_info, 'CameraInfo topic when demo_path is a bag.'),
     ParamSpec('demo_agent_mask_topic', _BAG.agent_mask, 'Agent mask topic when demo_path is a bag ("" for none).'),
+    ParamSpec('camera', '', 'A camera driver\'s topic layout, read instead of the (remapped) topic names: realsense '
+              '(realsense2_camera with align_depth), orbbec, zed, sim; "" keeps the topics as remapped. The table is '
+              'in msg_docs/topics.md.', choices=CAMERA_CHOICES, applies=NOW),
     ParamSpec('color_transport', 'raw', 'How colour arrives, as image_transport names it: raw (sensor_msgs/Image on '
               'color/image_raw) or compressed (sensor_msgs/CompressedImage, jpeg or png, on color/image_raw/compressed, '
               'the remapped colour topic plus /compressed). Images are decoded on the worker thread.',

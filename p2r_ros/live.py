@@ -38,6 +38,7 @@ from p2r_ros.errors import InputError, P2RError
 from p2r_ros.io import images
 from p2r_ros.io.bag import COMPRESSED_TYPE, IMAGE_TYPE, CameraTopics
 from p2r_ros.io.demo_source import check_demo_source, load_demo
+from p2r_ros.io.presets import preset_topics
 from p2r_ros.io.sync import DROP_CAUSES, PairedFrame, StampPairer
 
 #: Causes under which frames are dropped (never scored, for want of time or of a companion) ...
@@ -207,7 +208,10 @@ class LivePipeline:
         self._node_cfg = node_config({k: self.values[k] for k in NODE_SPECS})
         if self._node_cfg.demo_path:
             check_demo_source(self._node_cfg.demo_path, self._demo_topics())
-        self.topics, self.sink, self.clock = topics, sink, clock
+        self.sink, self.clock = sink, clock
+        #: The topics as the node resolved them (remapped), and those read: a ``camera`` preset's, or these.
+        self.given_topics = topics
+        self.topics = preset_topics(self._node_cfg.camera, topics)
         self._scorer_factory = scorer_factory
         self.counters = Counters()
         self._lock = threading.RLock()
@@ -279,6 +283,7 @@ class LivePipeline:
                 self._node_cfg = dataclasses.replace(self._node_cfg, **{k: changed[k] for k in now})
                 self._pairer.tolerance_ns = int(self._node_cfg.sync_tolerance_s * 1e9)
                 self._pairer.timeout_ns = int(self._node_cfg.sync_timeout_s * 1e9)
+                self.topics = preset_topics(self._node_cfg.camera, self.given_topics)
             later = sorted(set(changed) - set(now))
             self._pending.update(later)
             running = self._episode is not None
@@ -341,12 +346,12 @@ class LivePipeline:
     def camera_info(self, msg: Any) -> None:
         """A ``sensor_msgs/CameraInfo``-like message (``k``), or a ``(3, 3)`` K in pixels."""
         try:
-            K = images.checked_K(msg, self.topics.camera_info) if isinstance(msg, np.ndarray) else \
-                images.camera_info_to_K(msg, self.topics.camera_info)
+            model = images.CameraModel(images.checked_K(msg, self.topics.camera_info)) if isinstance(msg, np.ndarray) \
+                else images.camera_model(msg, self.topics.camera_info)
         except P2RError as err:
             self._reject('camera_info', f'camera_info received but unusable: {err}')
             return
-        self._take(self._pairer.add('info', 0, K, self.clock()))
+        self._take(self._pairer.add('info', 0, model, self.clock()))
 
     def camera_pose(self, msg: Any) -> None:
         """The colour camera's pose: a ``geometry_msgs/TransformStamped``-like message (the camera's optical frame,
@@ -732,6 +737,9 @@ class LivePipeline:
     def _to_frame(self, paired: PairedFrame) -> Frame:
         t = self.topics
         rgb, depth, mask = paired.color, paired.depth, paired.mask
+        if depth is not None and not isinstance(depth, np.ndarray):
+            images.check_registered(_frame_id_of(depth), _frame_id_of(rgb), self.subscribed('depth'),
+                                    self.subscribed('color'))
         if isinstance(rgb, images.RawCompressed):
             rgb = images.compressed_color_to_rgb(rgb, self.subscribed('color'))
             if rgb.shape[0] * rgb.shape[1] > self._node_cfg.max_image_pixels:
@@ -745,9 +753,19 @@ class LivePipeline:
             depth = images.depth_to_metres(depth, t.depth)
         if mask is not None and not isinstance(mask, np.ndarray):
             mask = images.mask_to_bool(mask, t.agent_mask)
+        if depth is not None and depth.shape != rgb.shape[:2]:
+            from p2r_ros.io.presets import aligned_depth_hint
+
+            hint = aligned_depth_hint(t.color)
+            raise InputError(f'depth on {self.subscribed("depth")} is {depth.shape[1]}x{depth.shape[0]} px but colour is '
+                             f'{rgb.shape[1]}x{rgb.shape[0]} px: it is not registered to colour; subscribe to the depth '
+                             'aligned to colour' + (f' ({hint})' if hint else ' (depth_image_proc register)'))
         pose = self._camera_pose
+        model: images.CameraModel | None = paired.info
+        if model is not None and model.distorted and self._scorer_cfg.undistort:
+            rgb, depth, mask = model.rectify(rgb), model.rectify(depth, nearest=True), model.rectify(mask, nearest=True)
         # K lifts depth; with a camera pose it also projects the demo into this camera's view (2-D too).
-        K = paired.info if depth is not None or pose is not None else None
+        K = model.K if model is not None and (depth is not None or pose is not None) else None
         return Frame(rgb=rgb, depth=depth, K=K, agent_mask=mask, stamp_ns=paired.stamp_ns, camera_pose=pose,
                      camera_frame=_frame_id_of(paired.color)).validated()
 

@@ -96,7 +96,6 @@ class RewardNode(Node):
         # would copy every pixel buffer into Python objects on the executor thread.
         self._streams: dict[str, tuple[str, Any]] = {}  # role -> (topic subscribed, subscription)
         self._follow_streams()
-        self.create_subscription(CameraInfo, 'color/camera_info', self.pipeline.camera_info, QOS['color/camera_info'])
         self.create_subscription(TransformStamped, CAMERA_POSE, self.pipeline.camera_pose, QOS[CAMERA_POSE])
         for name, call in (('~/start_episode', self.pipeline.start_episode), ('~/end_episode', self.pipeline.end_episode)):
             self.create_service(Trigger, name, functools.partial(self._answer, call), qos_profile=QOS[name])
@@ -113,20 +112,26 @@ class RewardNode(Node):
     def _follow_streams(self) -> None:
         """Subscribe to colour, and to depth and agent_mask exactly while the pipeline pairs colour with them, each
         on the topic and in the type its transport says (raw: Image, read in place; compressed: CompressedImage)."""
-        for role, name in (('color', 'color/image_raw'), ('depth', 'depth/image_raw'), ('mask', 'agent_mask')):
-            wanted = role == 'color' or role in self.pipeline.companions
-            topic = self.pipeline.subscribed(role) if wanted else ''
+        for role, name in (('color', 'color/image_raw'), ('info', 'color/camera_info'), ('depth', 'depth/image_raw'),
+                           ('mask', 'agent_mask')):
+            wanted = role in ('color', 'info') or role in self.pipeline.companions
+            topic = self.pipeline.topics.of(role) if role == 'info' else self.pipeline.subscribed(role) if wanted else ''
             have = self._streams.get(role)
             if have is not None and have[0] != topic:
                 self.destroy_subscription(self._streams.pop(role)[1])
                 have = None
-            if wanted and have is None:
+            if not wanted or have is not None:
+                continue
+            # (The topics are resolved: a remapped relative name, a camera preset's, or image_transport's subtopic.)
+            if role == 'info':
+                sub = self.create_subscription(CameraInfo, topic, self.pipeline.camera_info, QOS[name])
+            else:
                 raw = topic == self.pipeline.topics.of(role)
                 sub = self.create_subscription(
-                    Image if raw else CompressedImage, name if raw else topic,
+                    Image if raw else CompressedImage, topic,
                     functools.partial(self.pipeline.push if raw else self.pipeline.push_compressed, role),
                     QOS[name], raw=True)
-                self._streams[role] = (topic, sub)
+            self._streams[role] = (topic, sub)
 
     def topic_types(self) -> dict[str, list[str]]:
         """The graph's topics and their types (the pipeline's hint where a camera publishes another transport)."""

@@ -198,7 +198,8 @@ def score_episode(job: RescoreJob) -> EpisodeResult:
             out.source_sha256 = source_hash(job.path)
         scorer = EpisodeScorer(_load_demo(job.demo), job.config)
         start_warnings: tuple[str, ...] = ()
-        with BagFrameReader(job.path, job.topics, tolerance_s=job.tolerance_s, scalar_topics=SIM_TOPICS) as reader:
+        with BagFrameReader(job.path, job.topics, tolerance_s=job.tolerance_s, scalar_topics=SIM_TOPICS,
+                            undistort=job.config.undistort) as reader:
             try:
                 for frame in _in_chunks(reader.frames(), READ_CHUNK_FRAMES):
                     if out.first_rgb is None:

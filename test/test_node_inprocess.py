@@ -501,3 +501,30 @@ def test_a_camera_that_publishes_only_compressed_is_named_with_what_to_set(demo_
         h.spin_until(lambda: len(h.rewards) >= 1)
     finally:
         h.close()
+
+
+def test_a_camera_preset_subscribes_to_the_drivers_topics(demo_npz, rollout):
+    """``camera: realsense``: the node reads realsense2_camera's topics (aligned depth), whatever the remaps say."""
+    from p2r_ros.io.presets import CAMERA_PRESETS
+
+    rs = CAMERA_PRESETS['realsense'].topics
+    h = Harness(demo_npz, point_dims='auto', camera='realsense')
+    try:
+        assert h.node.pipeline.diagnostics().values['subscribed'] == f'{rs.color} {rs.depth}'
+        pubs = {'rgb': h.peer.create_publisher(Image, rs.color, 10), 'depth': h.peer.create_publisher(Image, rs.depth, 10),
+                'info': h.peer.create_publisher(CameraInfo, rs.camera_info, 10)}
+        for i, f in enumerate(rollout[:4]):
+            pubs['info'].publish(camera_info(f.K, *f.rgb.shape[:2], f.stamp_ns))
+            pubs['rgb'].publish(image(f.rgb, 'rgb8', f.stamp_ns, f.camera_frame))
+            pubs['depth'].publish(image(f.depth, '16UC1', f.stamp_ns, f.camera_frame))
+            if i == 0:
+                h.wait_paired(1)
+                assert h.call(h.start).success
+            h.spin_until(lambda: len(h.rewards) >= i + 1)
+        # Depth in the depth camera's own frame (realsense2_camera without align_depth) is refused, named.
+        f = rollout[4]
+        pubs['rgb'].publish(image(f.rgb, 'rgb8', f.stamp_ns, f.camera_frame))
+        pubs['depth'].publish(image(f.depth, '16UC1', f.stamp_ns, 'camera_depth_optical_frame'))
+        h.spin_until(lambda: 'aligned_depth_to_color' in h.node.pipeline.diagnostics().values['last_problem'])
+    finally:
+        h.close()

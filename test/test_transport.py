@@ -165,3 +165,81 @@ def test_compressed_twins_rescore_near_the_raw_rewards_and_rank_the_same(tmp_pat
         assert len(ra) == len(rb) == 51
         assert abs(rb.mean() - ra.mean()) <= 0.05 * abs(ra.mean()), (ep, ra.mean(), rb.mean())
     assert np.mean(b['rollout_000']) > np.mean(b['rollout_003'])
+
+
+def _textured(h=96, w=128, seed=0):
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    return cv2.resize(rng.uniform(0, 255, (h // 8, w // 8, 3)).astype(np.float32), (w, h),
+                      interpolation=cv2.INTER_CUBIC).clip(0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize('model, D', [('plumb_bob', [-0.25, 0.08, 0.001, -0.002, 0.0]),
+                                      ('rational_polynomial', [-0.2, 0.05, 0.001, 0.001, 0.0, 0.02, 0.0, 0.0]),
+                                      ('equidistant', [0.05, -0.01, 0.002, 0.0])])
+def test_rectify_is_opencvs_undistort_and_inverts_the_lens(model, D):
+    import cv2
+
+    from p2r_ros.io.transcode import distortion_maps
+
+    K = np.array([[110.0, 0, 63.5], [0, 110.0, 47.5], [0, 0, 1]])
+    cam = images.camera_model(SimpleNamespace(k=K.ravel(), distortion_model=model, d=D))
+    assert cam.distorted and cam.model == model
+    pinhole = _textured()
+    lens = cv2.remap(pinhole, *distortion_maps(K, model, np.array(D), 96, 128), cv2.INTER_LINEAR)
+    back = cam.rectify(lens)
+    if model == 'equidistant':
+        want = cv2.fisheye.undistortImage(lens, K, np.array(D), Knew=K)
+    else:
+        want = cv2.undistort(lens, K, np.array(D))
+    inner = (slice(12, -12), slice(16, -16))
+    assert np.abs(back[inner].astype(int) - want[inner].astype(int)).max() <= 1
+    assert np.abs(back[inner].astype(int) - pinhole[inner].astype(int)).mean() < 3.0  # the lens, undone
+    depth = np.full((96, 128), 1.5, np.float32)
+    assert set(np.unique(cam.rectify(depth, nearest=True))) <= {0.0, 1.5}  # no depth mixed
+
+
+def test_a_camera_info_without_distortion_is_a_pinhole_and_an_unknown_model_is_refused():
+    K = np.array([100.0, 0, 31.5, 0, 100.0, 23.5, 0, 0, 1])
+    assert not images.camera_model(SimpleNamespace(k=K, distortion_model='plumb_bob', d=[0.0] * 5)).distorted
+    assert not images.camera_model(SimpleNamespace(k=K, distortion_model='', d=[])).distorted
+    with pytest.raises(InputError, match="distortion model 'fisheye62'.*image_proc"):
+        images.camera_model(SimpleNamespace(k=K, distortion_model='fisheye62', d=[0.1] * 6))
+
+
+def test_depth_in_another_frame_or_size_is_refused_naming_the_aligned_topic(tmp_path):
+    """A RealSense's unaligned depth (its own optical frame, its own size) is refused, and the reason names the
+    aligned topic to subscribe to."""
+    from bagmaker import make_bag
+
+    from p2r_ros.io.presets import CAMERA_PRESETS
+
+    rs = CAMERA_PRESETS['realsense'].topics
+    with pytest.raises(InputError, match='aligned_depth_to_color.*align_depth.enable'):
+        images.check_registered('camera_depth_optical_frame', 'camera_color_optical_frame', '/camera/camera/depth/'
+                                'image_rect_raw', rs.color)
+    images.check_registered('cam', 'cam', 'd', 'c')
+    images.check_registered('', 'cam', 'd', 'c')
+    bag = make_bag(tmp_path / 'b', depth_size=(24, 32))
+    frames, problems, _ = _read(bag)
+    assert all(f.depth is None for f in frames)
+    assert any('not registered to colour' in p for p in problems), problems
+
+
+def test_a_camera_preset_names_the_drivers_topics(tmp_path):
+    from p2r_ros.cli.common import add_topic_flags, topics_from
+    from p2r_ros.io.presets import CAMERA_PRESETS
+    import argparse
+
+    p = argparse.ArgumentParser()
+    add_topic_flags(p)
+    t = topics_from(p.parse_args(['--camera', 'realsense']))
+    assert t.color == '/camera/camera/color/image_raw' and t.depth.endswith('aligned_depth_to_color/image_raw')
+    assert topics_from(p.parse_args([])).color == '/camera/color/image_raw'
+    # A bag recorded in RealSense's layout (compressed) is read with the preset alone.
+    packed = compress_bag(BAGS / 'drawer-open-v3' / 'rollout_000', tmp_path / 'rs', out_topics=CAMERA_PRESETS['realsense'].topics)
+    frames, problems, topics = _read(packed, **{k: getattr(CAMERA_PRESETS['realsense'].topics, k)
+                                               for k in ('color', 'depth', 'camera_info', 'agent_mask')})
+    assert topics.depth == '/camera/camera/aligned_depth_to_color/image_raw/compressedDepth'
+    assert len(frames) == 51 and all(f.depth is not None for f in frames), problems

@@ -9,11 +9,13 @@ from __future__ import annotations
 import argparse
 import functools
 import sys
+from dataclasses import replace
 from typing import Any, Callable, NoReturn
 
 from p2r_ros.config import load_parameters_yaml, node_config, scorer_config, split_parameters
 from p2r_ros.errors import P2RError
 from p2r_ros.io.bag import TRANSPORTS, CameraTopics
+from p2r_ros.io.presets import CAMERA_CHOICES, preset_topics
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -32,6 +34,9 @@ def add_topic_flags(p: argparse.ArgumentParser, prefix: str = '') -> None:
                    help=f'CameraInfo topic (default {d.camera_info})')
     p.add_argument(f'--{prefix}agent-mask-topic', default=d.agent_mask,
                    help=f'agent mask topic, "" for none (default {d.agent_mask})')
+    p.add_argument(f'--{prefix}camera', default='', choices=CAMERA_CHOICES, metavar='PRESET',
+                   help='a camera driver\'s topic layout (realsense, orbbec, zed, sim: msg_docs/topics.md); it replaces '
+                        'the topic flags')
     p.add_argument(f'--{prefix}transport', default=d.transport, choices=TRANSPORTS,
                    help='where a bag has a camera stream raw and also as image_transport\'s <topic>/compressed '
                         '(colour, jpeg/png) or <topic>/compressedDepth (depth): which one is read. auto (default): '
@@ -40,8 +45,10 @@ def add_topic_flags(p: argparse.ArgumentParser, prefix: str = '') -> None:
 
 def topics_from(args: argparse.Namespace, prefix: str = '') -> CameraTopics:
     g = lambda name: getattr(args, prefix + name)  # noqa: E731
-    return CameraTopics(color=g('color_topic'), depth=g('depth_topic'), camera_info=g('camera_info_topic'),
-                        agent_mask=g('agent_mask_topic'), transport=getattr(args, prefix + 'transport', 'auto'))
+    given = CameraTopics(color=g('color_topic'), depth=g('depth_topic'), camera_info=g('camera_info_topic'),
+                         agent_mask=g('agent_mask_topic'))
+    return replace(preset_topics(getattr(args, prefix + 'camera', '') or '', given),
+                   transport=getattr(args, prefix + 'transport', 'auto'))
 
 
 def add_config_flags(p: argparse.ArgumentParser) -> None:

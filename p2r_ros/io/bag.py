@@ -221,8 +221,10 @@ class BagFrameReader:
     def __init__(self, path: str | Path, topics: CameraTopics = CameraTopics(), *,
                  tolerance_s: float = DEFAULT_TOLERANCE_S,
                  use_depth: bool = True, use_agent_mask: bool = True, scalar_topics: Sequence[str] = (),
-                 tf_topic: str = TF_STATIC_TOPIC) -> None:
+                 tf_topic: str = TF_STATIC_TOPIC, undistort: bool = True) -> None:
         self.path = Path(path)
+        #: Rectify every frame whose camera_info has lens distortion (:class:`p2r_ros.io.images.CameraModel`).
+        self.undistort = undistort
         self.tf_topic = tf_topic
         #: ``(4, 4)`` the colour camera's optical frame in the root of the bag's ``tf_topic`` tree (its header's
         #: frame_id resolved), or None; set by :meth:`frames` and given to every frame.
@@ -361,6 +363,8 @@ class BagFrameReader:
                     pose_pending = False
                     self._resolve_pose(transforms, str(msg.header.frame_id))
                 try:
+                    if role == 'depth':
+                        images.check_registered(str(msg.header.frame_id), self.camera_frame, t.depth, t.color)
                     payload = self._convert(role, conn, msg)
                 except InputError as err:
                     self._problem(f'{err}; those messages are skipped')
@@ -441,14 +445,16 @@ class BagFrameReader:
         if role == 'mask':
             return (images.compressed_to_array(msg, conn.topic) > 0 if compressed
                     else images.mask_to_bool(msg, conn.topic))
-        return images.camera_info_to_K(msg, conn.topic)
+        return images.camera_model(msg, conn.topic)
 
     def _frame(self, paired: PairedFrame) -> Frame:
         """The :class:`Frame` of a paired colour image; what could not be paired is a problem."""
         t, tol = self.topics, self.tolerance_ns
         rgb = paired.color
-        frame = Frame(rgb=rgb, K=paired.info, stamp_ns=paired.stamp_ns, camera_pose=self.camera_pose,
-                      camera_frame=self.camera_frame)
+        model: images.CameraModel | None = paired.info
+        rectify = self.undistort and model is not None and model.distorted
+        frame = Frame(rgb=model.rectify(rgb) if rectify else rgb, K=None if model is None else model.K,
+                      stamp_ns=paired.stamp_ns, camera_pose=self.camera_pose, camera_frame=self.camera_frame)
         for role, topic in (('depth', t.depth), ('mask', t.agent_mask)):
             if role in paired.missing:
                 self._problem(f'some frames on {t.color} have no {role} within {tol / 1e9:.3f} s on {topic}')
@@ -461,10 +467,16 @@ class BagFrameReader:
                               'is dropped for those frames')
                 continue
             if arr.shape != rgb.shape[:2]:
+                from p2r_ros.io.presets import aligned_depth_hint
+
+                hint = aligned_depth_hint(t.color) if role == 'depth' else ''
                 self._problem(f'{topic} is {arr.shape[1]}x{arr.shape[0]} px but {t.color} is '
-                              f'{rgb.shape[1]}x{rgb.shape[0]} px; {role} is dropped for those frames')
+                              f'{rgb.shape[1]}x{rgb.shape[0]} px: not registered to colour; {role} is dropped for those '
+                              f'frames' + (f'. The depth registered to this colour is on {hint}' if hint else ''))
                 continue
             self._paired[role] += 1
+            if rectify:
+                arr = model.rectify(arr, nearest=True)
             if role == 'depth':
                 frame.depth = arr
             else:

@@ -49,15 +49,16 @@ def check_demo_source(path: str | Path, topics: CameraTopics = CameraTopics()) -
 
 
 def read_demo_frames(path: str | Path, topics: CameraTopics = CameraTopics(), *,
-                     tolerance_s: float = DEFAULT_TOLERANCE_S) -> tuple[list[Frame], list[str]]:
-    """Frames of a demo bag or video, and the problems met reading them."""
+                     tolerance_s: float = DEFAULT_TOLERANCE_S, undistort: bool = True) -> tuple[list[Frame], list[str]]:
+    """Frames of a demo bag (rectified where its camera_info has distortion and ``undistort``) or video, and the
+    problems met reading them."""
     p = Path(path)
     if not p.exists():
         msg = f'demo {p} does not exist; {_NOT_A_DEMO}'
         raise DemoError(msg)
     if is_bag(p):
         try:
-            with BagFrameReader(p, topics, tolerance_s=tolerance_s) as reader:
+            with BagFrameReader(p, topics, tolerance_s=tolerance_s, undistort=undistort) as reader:
                 frames = list(reader.frames())
                 return frames, reader.problems
         except BagError as err:
@@ -75,7 +76,7 @@ def load_demo(path: str | Path, config: Any, topics: CameraTopics = CameraTopics
     p = Path(path)
     if p.suffix == '.npz':
         return load_demo_npz(p)
-    frames, problems = read_demo_frames(p, topics, tolerance_s=tolerance_s)
+    frames, problems = read_demo_frames(p, topics, tolerance_s=tolerance_s, undistort=config.undistort)
     source = {'path': str(p.resolve()), 'sha256': source_hash(p), 'problems': problems,
               'kind': 'bag' if is_bag(p) else 'video'}
     return prepare_demo(frames, config, source=source)

@@ -233,6 +233,73 @@ def compressed_color_to_rgb(msg: Any, what: str = 'compressed colour image') -> 
     return img
 
 
+#: CameraInfo distortion models that :class:`CameraModel` removes (sensor_msgs/distortion_models.hpp names), and
+#: how many coefficients each takes (OpenCV's order: k1 k2 p1 p2 k3 [k4 k5 k6]; equidistant: k1 k2 k3 k4).
+DISTORTION_MODELS = {'plumb_bob': 5, 'rational_polynomial': 8, 'equidistant': 4}
+
+
+@dataclass
+class CameraModel:
+    """A camera_info's intrinsics and lens distortion; :meth:`rectify` removes the distortion from a frame's images.
+
+    ``K`` is kept as the rectified images' intrinsics (the pinhole model every lift and projection uses), as
+    image_proc's rectify keeps it. ``D`` all zero (or no model) is a pinhole camera: nothing is remapped.
+    """
+
+    K: np.ndarray
+    model: str = ''
+    D: np.ndarray | None = None
+    _maps: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] | None = None
+
+    @property
+    def distorted(self) -> bool:
+        return self.D is not None and bool(np.any(self.D != 0))
+
+    def _map(self, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+        if self._maps is None:
+            self._maps = {}
+        if (h, w) not in self._maps:
+            if self.model == 'equidistant':
+                m = cv2.fisheye.initUndistortRectifyMap(self.K, self.D[:4], np.eye(3), self.K, (w, h), cv2.CV_32FC1)
+            else:
+                m = cv2.initUndistortRectifyMap(self.K, self.D, None, self.K, (w, h), cv2.CV_32FC1)
+            self._maps[(h, w)] = m
+        return self._maps[(h, w)]
+
+    def rectify(self, img: np.ndarray | None, *, nearest: bool = False) -> np.ndarray | None:
+        """``img`` as a pinhole camera of intrinsics ``K`` would see it (colour bilinear; depth and masks with
+        ``nearest``, so that no depth mixes two surfaces). Pixels that map outside the image are 0 (no return)."""
+        if img is None or not self.distorted:
+            return img
+        mx, my = self._map(*img.shape[:2])
+        src = img.astype(np.uint8) if img.dtype == bool else img
+        out = cv2.remap(src, mx, my, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        return out > 0 if img.dtype == bool else out
+
+
+def camera_model(msg: Any, what: str = 'camera_info') -> CameraModel:
+    """sensor_msgs/CameraInfo to a :class:`CameraModel`: ``k`` (checked by :func:`checked_K`) and its distortion.
+
+    An unknown ``distortion_model`` with non-zero ``d`` is refused: the pixels could not be lifted right.
+    """
+    K = checked_K(getattr(msg, 'k', None), what)
+    model = str(getattr(msg, 'distortion_model', '') or '')
+    d = np.asarray(getattr(msg, 'd', None) if getattr(msg, 'd', None) is not None else [], np.float64).ravel()
+    if not d.size or not np.any(d != 0):
+        return CameraModel(K, model)
+    if model not in DISTORTION_MODELS:
+        msg_ = (f'{what} has distortion model {model!r} with coefficients {d.tolist()}; supported: '
+                f'{", ".join(DISTORTION_MODELS)}. Rectify the images first (image_proc) and publish their camera_info')
+        raise InputError(msg_)
+    if not np.isfinite(d).all():
+        raise InputError(f'{what} has non-finite distortion coefficients {d.tolist()}')
+    n = DISTORTION_MODELS[model]
+    D = np.zeros(n)
+    D[:min(n, d.size)] = d[:n]
+    return CameraModel(K, model, D)
+
+
 def camera_info_to_K(msg: Any, what: str = 'camera_info') -> np.ndarray:
     """sensor_msgs/CameraInfo to its ``(3, 3) float64`` intrinsics ``k`` (checked by :func:`checked_K`)."""
     return checked_K(getattr(msg, 'k', None), what)
@@ -436,3 +503,19 @@ def compressed_message(msg: Any, what: str = 'compressed image') -> RawCompresse
     h, w = encoded_size(data[skip:])
     return RawCompressed(stamp_ns=int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec),
                          frame_id=str(header.frame_id), format=str(msg.format), data=data, height=h, width=w)
+
+
+def check_registered(depth_frame: str, color_frame: str, depth_topic: str, color_topic: str) -> None:
+    """Refuse depth in another optical frame than colour's (a driver's unaligned depth): its pixels are not colour's.
+
+    Equal frame ids, or either unknown (''), pass.
+    """
+    a, b = depth_frame.strip().lstrip('/'), color_frame.strip().lstrip('/')
+    if a and b and a != b:
+        from p2r_ros.io.presets import aligned_depth_hint
+
+        hint = aligned_depth_hint(color_topic)
+        msg = (f'depth on {depth_topic} is in frame {a!r} but colour on {color_topic} is in {b!r}: it is not registered '
+               'to colour; subscribe to the depth aligned to colour' + (f' ({hint})' if hint else '') +
+               ' or register it (depth_image_proc register)')
+        raise InputError(msg)
