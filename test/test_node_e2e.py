@@ -23,6 +23,10 @@ from p2r_ros.io.demo_source import load_demo
 
 TASK = 'drawer-open-v3'
 CAMERA = ['/camera/color/image_raw', '/camera/depth/image_raw', '/camera/color/camera_info']  # what the node subscribes
+#: An armed episode waits for its first frame longer than the default 10 s: on a loaded machine the player's first
+#: frame can come later than that (the tests wait on events; their deadlines only bound a hang).
+PATIENT = ['-p', 'start_timeout_s:=120.0']
+NODE = [sys.executable, '-m', 'p2r_ros.node', '--ros-args', *PATIENT]
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 REMAPS = ['-r', 'color/image_raw:=/camera/color/image_raw', '-r', 'depth/image_raw:=/camera/depth/image_raw',
           '-r', 'color/camera_info:=/camera/color/camera_info', '-r', 'agent_mask:=/camera/agent_mask',
@@ -39,7 +43,7 @@ def demo_npz(tmp_path_factory):
 @pytest.fixture(scope='module')
 def node_process(demo_npz, tmp_path_factory):
     log = (tmp_path_factory.mktemp('node_log') / 'node.log').open('w')
-    proc = subprocess.Popen([sys.executable, '-m', 'p2r_ros.node', '--ros-args', '-p', f'demo_path:={demo_npz}',
+    proc = subprocess.Popen([*NODE, '-p', f'demo_path:={demo_npz}',
                              *REMAPS], env=dict(os.environ), stdout=log, stderr=subprocess.STDOUT, text=True)
     proc.log_path = log.name
     yield proc
@@ -67,7 +71,7 @@ def client():
     rclpy.shutdown(context=ctx)
 
 
-def _call(node, cli, timeout=10.0):
+def _call(node, cli, timeout=60.0):
     fut = cli.call_async(Trigger.Request())
     node.executor_.spin_until_future_complete(fut, timeout_sec=timeout)
     assert fut.done(), 'service call timed out'
@@ -80,8 +84,8 @@ def _play_episode(client, bag):
     s2 = None
     start = client.create_client(Trigger, '/p2r_reward/start_episode')
     end = client.create_client(Trigger, '/p2r_reward/end_episode')
-    assert start.wait_for_service(timeout_sec=30) and end.wait_for_service(timeout_sec=30)
-    deadline = time.monotonic() + 30
+    assert start.wait_for_service(timeout_sec=120) and end.wait_for_service(timeout_sec=120)
+    deadline = time.monotonic() + 120
     while True:  # the node answers 'loading' until its demo is ready, then arms: the next frame starts the episode
         r = _call(client, start)
         if r.success:
@@ -150,7 +154,7 @@ def test_a_signal_mid_episode_ends_the_episode_and_the_node_exits_0(demo_npz, cl
 
     frames = read_frames(BAGS / TASK / 'rollout_000')[:10]
     log = (tmp_path / 'node.log').open('w')
-    proc = subprocess.Popen([sys.executable, '-m', 'p2r_ros.node', '--ros-args', '-p', f'demo_path:={demo_npz}',
+    proc = subprocess.Popen([*NODE, '-p', f'demo_path:={demo_npz}',
                              '-r', '__node:=p2r_signalled', *REMAPS], env=dict(os.environ), stdout=log,
                             stderr=subprocess.STDOUT, text=True)
     rewards, returns = [], []
@@ -160,21 +164,21 @@ def test_a_signal_mid_episode_ends_the_episode_and_the_node_exits_0(demo_npz, cl
     pub = client.create_publisher(Image, CAMERA[0], 10)
     start = client.create_client(Trigger, '/p2r_signalled/start_episode')
     try:
-        assert start.wait_for_service(timeout_sec=30)
-        deadline = time.monotonic() + 30
+        assert start.wait_for_service(timeout_sec=120)
+        deadline = time.monotonic() + 120
         while not (r := _call(client, start)).success:  # 'the demo is loading' until it is ready
             assert time.monotonic() < deadline, r.message
             time.sleep(0.2)
         while pub.get_subscription_count() == 0:
             client.executor_.spin_once(timeout_sec=0.05)
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + 120
         for i, f in enumerate(frames, start=1):  # each frame once the last one is scored
             pub.publish(image(f.rgb, 'rgb8', f.stamp_ns, f.camera_frame))
             while len(rewards) < i and time.monotonic() < deadline:
                 client.executor_.spin_once(timeout_sec=0.05)
         assert len(rewards) == len(frames), open(log.name).read()
         proc.send_signal(getattr(signal, sig))
-        deadline = time.monotonic() + 20
+        deadline = time.monotonic() + 60
         while (proc.poll() is None or not returns) and time.monotonic() < deadline:
             client.executor_.spin_once(timeout_sec=0.05)
     finally:
@@ -206,7 +210,7 @@ def test_faults_mid_episode_publisher_killed_camera_stopped_demo_changed(demo_np
     other = tmp_path / 'other_demo.npz'
     shutil.copy(demo_npz, other)
     log = (tmp_path / 'node.log').open('w')
-    node = subprocess.Popen([sys.executable, '-m', 'p2r_ros.node', '--ros-args', '-p', f'demo_path:={demo_npz}',
+    node = subprocess.Popen([*NODE, '-p', f'demo_path:={demo_npz}',
                              '-r', '__node:=p2r_faults', *REMAPS], env=dict(os.environ), stdout=log,
                             stderr=subprocess.STDOUT, text=True)
     camera_cmd = [sys.executable, str(ROOT / 'test' / 'camera_publisher.py'), str(BAGS / TASK / 'rollout_000')]
@@ -219,7 +223,7 @@ def test_faults_mid_episode_publisher_killed_camera_stopped_demo_changed(demo_np
     end = client.create_client(Trigger, f'{name}/end_episode')
     params = client.create_client(SetParameters, f'{name}/set_parameters')
 
-    def spin(seconds=0.0, until=lambda: False, timeout=30.0):
+    def spin(seconds=0.0, until=lambda: False, timeout=120.0):
         t_end, deadline = time.monotonic() + seconds, time.monotonic() + timeout
         while (time.monotonic() < t_end or (seconds == 0 and not until())) and time.monotonic() < deadline:
             client.executor_.spin_once(timeout_sec=0.05)
@@ -230,8 +234,8 @@ def test_faults_mid_episode_publisher_killed_camera_stopped_demo_changed(demo_np
         spin(until=lambda: len(rewards) >= target)
 
     try:
-        assert start.wait_for_service(timeout_sec=30) and params.wait_for_service(timeout_sec=30)
-        deadline = time.monotonic() + 30
+        assert start.wait_for_service(timeout_sec=120) and params.wait_for_service(timeout_sec=120)
+        deadline = time.monotonic() + 120
         while not (r := _call(client, start)).success:  # 'the demo is loading' until it is ready
             assert time.monotonic() < deadline, r.message
             time.sleep(0.2)

@@ -62,9 +62,9 @@ class Harness:
         self.start = self.peer.create_client(Trigger, f'{self.ns}/start_episode')
         self.end = self.peer.create_client(Trigger, f'{self.ns}/end_episode')
         self.spin_until(lambda: self.start.service_is_ready() and self.end.service_is_ready())
-        self.spin_until(lambda: self.node.pipeline.demo_status != 'loading', timeout=20)
+        self.spin_until(lambda: self.node.pipeline.demo_status != 'loading', timeout=120)
 
-    def spin_until(self, cond, timeout=10.0):
+    def spin_until(self, cond, timeout=60.0):
         deadline = time.monotonic() + timeout
         while not cond():
             assert time.monotonic() < deadline, 'timed out'
@@ -82,7 +82,7 @@ class Harness:
 
     def service(self, srv_type, name, **fields):
         client = self.peer.create_client(srv_type, f'{self.ns}/{name}')
-        assert client.wait_for_service(timeout_sec=5)
+        assert client.wait_for_service(timeout_sec=30)
         try:
             return self.call(client, srv_type.Request(**fields))
         finally:

@@ -238,7 +238,8 @@ def test_a_camera_preset_names_the_drivers_topics(tmp_path):
     assert t.color == '/camera/camera/color/image_raw' and t.depth.endswith('aligned_depth_to_color/image_raw')
     assert topics_from(p.parse_args([])).color == '/camera/color/image_raw'
     # A bag recorded in RealSense's layout (compressed) is read with the preset alone.
-    packed = compress_bag(BAGS / 'drawer-open-v3' / 'rollout_000', tmp_path / 'rs', out_topics=CAMERA_PRESETS['realsense'].topics)
+    packed = compress_bag(BAGS / 'drawer-open-v3' / 'rollout_000', tmp_path / 'rs',
+                          out_topics=CAMERA_PRESETS['realsense'].topics)
     frames, problems, topics = _read(packed, **{k: getattr(CAMERA_PRESETS['realsense'].topics, k)
                                                for k in ('color', 'depth', 'camera_info', 'agent_mask')})
     assert topics.depth == '/camera/camera/aligned_depth_to_color/image_raw/compressedDepth'
