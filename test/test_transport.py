@@ -244,3 +244,18 @@ def test_a_camera_preset_names_the_drivers_topics(tmp_path):
                                                for k in ('color', 'depth', 'camera_info', 'agent_mask')})
     assert topics.depth == '/camera/camera/aligned_depth_to_color/image_raw/compressedDepth'
     assert len(frames) == 51 and all(f.depth is not None for f in frames), problems
+
+
+def test_p2r_sim_transcode_writes_a_realsense_recording_that_the_preset_reads(tmp_path):
+    from p2r_ros.cli.sim import main
+    from p2r_ros.io.bag import BagFrameReader
+    from p2r_ros.io.presets import CAMERA_PRESETS
+
+    src = BAGS / 'drawer-open-v3' / 'rollout_000'
+    assert main(['transcode', str(src), str(tmp_path / 'rs'), '--layout', 'realsense',
+                 '--lens', 'plumb_bob:-0.15,0.05,0.0005,-0.0005,0']) == 0
+    with BagFrameReader(tmp_path / 'rs', CAMERA_PRESETS['realsense'].topics) as r:
+        frames = list(r.frames())
+    assert r.topics.color == '/camera/camera/color/image_raw/compressed' and not r.problems, r.problems
+    assert len(frames) == 51 and all(f.depth is not None for f in frames)
+    assert main(['transcode', str(src), str(tmp_path / 'bad'), '--lens', 'plumb_bob:0.1']) == 2

@@ -4,6 +4,7 @@
     p2r-sim dataset --tasks drawer-open-v3 door-open-v3 --episodes 50 --out .cache/dataset
     p2r-sim multiview --episodes 3 --out .cache/train/mv   # several cameras at once: p2r-train descriptors
     p2r-sim trackdata --out .cache/train/tracks           # clips with true tracks: p2r-train tracker
+    p2r-sim transcode bags/drawer-open-v3/rollout_000 rs_bag --layout realsense --lens plumb_bob:-0.15,0.05,0,0,0
 """
 
 from __future__ import annotations
@@ -39,6 +40,32 @@ def _check_tasks(tasks: list[str]) -> None:
     if unknown:
         msg = f'unknown Meta-World task(s) {", ".join(unknown)}; e.g. {", ".join(DEFAULT_TASKS)}'
         raise P2RError(msg)
+
+
+def _transcode(args: argparse.Namespace) -> int:
+    from p2r_ros.io.images import DISTORTION_MODELS
+    from p2r_ros.io.presets import CAMERA_PRESETS
+    from p2r_ros.io.transcode import transcode_bag
+
+    if args.layout not in CAMERA_PRESETS:
+        raise P2RError(f'unknown --layout {args.layout!r}; choose one of {", ".join(CAMERA_PRESETS)}')
+    lens = None
+    if args.lens:
+        model, _, coeffs = args.lens.partition(':')
+        try:
+            values = [float(c) for c in coeffs.split(',') if c.strip()]
+        except ValueError:
+            values = []
+        if model not in DISTORTION_MODELS or len(values) != DISTORTION_MODELS[model]:
+            raise P2RError(f'--lens {args.lens!r}: give MODEL:C1,...,Cn with MODEL one of '
+                           f'{", ".join(f"{m} ({n} coefficients)" for m, n in DISTORTION_MODELS.items())}')
+        lens = (model, values)
+    out = transcode_bag(args.src, args.dst, out_topics=CAMERA_PRESETS[args.layout].topics, compress=not args.raw,
+                        keep_raw=args.keep_raw, jpeg_quality=args.jpeg_quality, depth_encoding=args.depth_encoding,
+                        distortion=lens)
+    print(f'p2r-sim: wrote {out} ({args.layout} layout{", raw" if args.raw else ", compressed"}'
+          f'{f", lens {lens[0]}" if lens else ""}); read it with --camera {args.layout}')
+    return 0
 
 
 @cli_errors('p2r-sim')
@@ -93,7 +120,22 @@ def main(argv: list[str] | None = None) -> int:
     td.add_argument('--frames', type=int, default=24, help='frames per clip (default 24)')
     td.add_argument('--seed', type=int, default=0, help='another seed gives a disjoint set (validation: 1)')
     td.add_argument('--workers', type=int, default=2)
+    tc = sub.add_parser('transcode', help='rewrite a recorded bag as a real camera driver records it: image_transport\'s '
+                        'compressed topics, a driver\'s topic layout, a lens (docs/transports.md)')
+    tc.add_argument('src', help='a bag recorded by p2r-sim (or any bag with the sim\'s topics)')
+    tc.add_argument('dst', help='the bag to write')
+    tc.add_argument('--layout', default='sim', help='topic layout of the new bag: realsense, orbbec, zed or sim')
+    tc.add_argument('--raw', action='store_true', help='keep raw Images (only --layout and --lens change)')
+    tc.add_argument('--keep-raw', action='store_true', help='write the raw topics beside the compressed ones')
+    tc.add_argument('--jpeg-quality', type=int, default=90)
+    tc.add_argument('--depth-encoding', default='16UC1', choices=('16UC1', '32FC1'),
+                    help='compressedDepth of millimetres (16UC1, default) or of quantized inverse depth (32FC1)')
+    tc.add_argument('--lens', default='', metavar='MODEL:C1,C2,...',
+                    help='warp the images as a lens of this camera_info distortion would, and write its model and '
+                         'coefficients into camera_info, e.g. plumb_bob:-0.15,0.05,0.0005,-0.0005,0')
     args = parser.parse_args(argv)
+    if args.cmd == 'transcode':
+        return _transcode(args)
     from p2r_ros.sim.recorder import EpisodeSpec, record_episode
 
     if args.cmd == 'trackdata':
