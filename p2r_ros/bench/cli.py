@@ -129,6 +129,9 @@ def main(argv: list[str] | None = None) -> int:
     gp.add_argument('--variants', nargs='+', default=None, help='only these variants (default: all)')
     lat = sub.add_parser('latency', help='live latency and sustained rate (640x480 RGB-D)')
     lat.add_argument('--cache', default='.cache/bench/latency')
+    lat.add_argument('--compressed', action='store_true',
+                     help='also measure the node on the same frames as jpeg and compressedDepth (its color_transport '
+                          'and depth_transport), in the same run')
     lat.add_argument('--seconds', type=float, default=4.0, help='publishing time per rate')
     lat.add_argument('--json', default=None)
     lat.add_argument('--node-param', action='append', default=[], metavar='NAME:=VALUE',
@@ -272,7 +275,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == 'latency':
         from p2r_ros.bench.latency import run
 
-        res = run(Path(args.cache), seconds=args.seconds, node_params=tuple(args.node_param))
+        res = run(Path(args.cache), seconds=args.seconds, node_params=tuple(args.node_param),
+                  compressed=args.compressed)
         print(json.dumps(res, indent=1))
         if args.json:
             Path(args.json).write_text(json.dumps(res, indent=1))

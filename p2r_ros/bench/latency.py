@@ -74,14 +74,15 @@ def ensure_frames(cache: Path) -> tuple[Path, Path]:
 class Bench:
     """Publisher and receiver in this process."""
 
-    def __init__(self, frames: list[Any]) -> None:
+    def __init__(self, frames: list[Any], *, compressed: bool = False) -> None:
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import QoSProfile, ReliabilityPolicy
-        from sensor_msgs.msg import CameraInfo, Image
+        from sensor_msgs.msg import CameraInfo, CompressedImage, Image
         from std_msgs.msg import Float32
 
-        from p2r_ros.io.images import image_fields
+        from p2r_ros.io.images import compressed_depth_message, image_fields
+        from p2r_ros.io.transcode import jpeg_message
 
         self.rclpy = rclpy
         self.ctx = rclpy.Context()
@@ -91,14 +92,24 @@ class Bench:
         self.pub_rgb = self.node.create_publisher(Image, '/camera/color/image_raw', qos)
         self.pub_depth = self.node.create_publisher(Image, '/camera/depth/image_raw', qos)
         self.pub_info = self.node.create_publisher(CameraInfo, '/camera/color/camera_info', qos)
+        #: Compressed: jpeg colour on .../compressed and compressedDepth 16UC1 on .../compressedDepth (a RealSense
+        #: driver's image_transport topics) instead of the raw Images.
+        self.compressed = compressed
+        self.pub_packed = (self.node.create_publisher(CompressedImage, '/camera/color/image_raw/compressed', qos),
+                           self.node.create_publisher(CompressedImage, '/camera/depth/image_raw/compressedDepth', qos))
         self.msgs = []
         for f in frames:
             pair = []
-            for arr, enc in ((f.rgb, 'rgb8'), (f.depth, '32FC1')):
-                fl = image_fields(arr, enc)
-                pair.append(Image(height=fl['height'], width=fl['width'], encoding=enc, is_bigendian=0,
-                                  step=fl['step'], data=fl['data']))
-                pair[-1].header.frame_id = f.camera_frame  # the bag's camera (the demo's): the same view
+            if compressed:
+                for fmt, data in (jpeg_message(f.rgb, 90), compressed_depth_message(f.depth, '16UC1')):
+                    pair.append(CompressedImage(format=fmt, data=data))
+                    pair[-1].header.frame_id = f.camera_frame
+            else:
+                for arr, enc in ((f.rgb, 'rgb8'), (f.depth, '32FC1')):
+                    fl = image_fields(arr, enc)
+                    pair.append(Image(height=fl['height'], width=fl['width'], encoding=enc, is_bigendian=0,
+                                      step=fl['step'], data=fl['data']))
+                    pair[-1].header.frame_id = f.camera_frame  # the bag's camera (the demo's): the same view
             info = CameraInfo(height=f.rgb.shape[0], width=f.rgb.shape[1], k=[float(x) for x in f.K.ravel()])
             self.msgs.append((pair[0], pair[1], info))
         self.received: list[int] = []  # receipt times (ns) of the rewards
@@ -127,8 +138,9 @@ class Bench:
         for m in (info, rgb, depth):
             m.header.stamp.sec, m.header.stamp.nanosec = divmod(ns, 1_000_000_000)
         self.pub_info.publish(info)
-        self.pub_rgb.publish(rgb)
-        self.pub_depth.publish(depth)
+        pub_rgb, pub_depth = self.pub_packed if self.compressed else (self.pub_rgb, self.pub_depth)
+        pub_rgb.publish(rgb)
+        pub_depth.publish(depth)
         return ns
 
     def clear(self) -> None:
@@ -260,9 +272,14 @@ def stop_process(proc: subprocess.Popen, grace_s: float = 10.0) -> str:
         return f'SIGKILL (no exit {grace_s:g} s after SIGINT)'
 
 
+#: The node's parameters for the bench's compressed topics.
+COMPRESSED_PARAMS = ('color_transport:=compressed', 'depth_transport:=compressedDepth')
+
+
 def run(cache: Path, *, rates: tuple[int, ...] = RATES, seconds: float = 4.0,
-        node_params: tuple[str, ...] = ()) -> dict[str, Any]:
-    """The sweep for both subjects; ``node_params``: extra ``name:=value`` parameters for the node."""
+        node_params: tuple[str, ...] = (), compressed: bool = False) -> dict[str, Any]:
+    """The sweep for both subjects; ``node_params``: extra ``name:=value`` parameters for the node. With
+    ``compressed``, the node is also measured on the same frames sent as jpeg and compressedDepth, in the same run."""
     from p2r_ros.config import scorer_config
     from p2r_ros.core.demo import save_demo
     from p2r_ros.io.bag import read_frames
@@ -278,12 +295,24 @@ def run(cache: Path, *, rates: tuple[int, ...] = RATES, seconds: float = 4.0,
         node = measure('node', bench, demo_npz, rates, seconds, node_params)
     finally:
         bench.close()
+    packed = None
+    if compressed:
+        bench = Bench(frames, compressed=True)
+        try:
+            packed = measure('node', bench, demo_npz, rates, seconds, (*node_params, *COMPRESSED_PARAMS))
+        finally:
+            bench.close()
     b30, n30 = baseline['rates'][rates[0]], node['rates'][rates[0]]
     return {'image': '640x480 rgb8 + 32FC1 depth + camera_info', 'seconds_per_rate': seconds,
             'node_params': list(node_params),
             'baseline': baseline, 'node': node,
             'rate_ratio': node['max_sustained_hz'] / max(1, baseline['max_sustained_hz']),
-            'p99_over_baseline_ms_at_30hz': n30.get('p99_ms', float('nan')) - b30.get('p99_ms', float('nan'))}
+            'p99_over_baseline_ms_at_30hz': n30.get('p99_ms', float('nan')) - b30.get('p99_ms', float('nan')),
+            **({} if packed is None else {
+                'node_compressed': packed,
+                'compressed_rate_ratio_to_raw_node': packed['max_sustained_hz'] / max(1, node['max_sustained_hz']),
+                'compressed_p99_over_raw_node_ms_at_30hz':
+                    packed['rates'][rates[0]].get('p99_ms', float('nan')) - n30.get('p99_ms', float('nan'))})}
 
 
 class _NullSink:
