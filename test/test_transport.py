@@ -259,3 +259,36 @@ def test_p2r_sim_transcode_writes_a_realsense_recording_that_the_preset_reads(tm
     assert r.topics.color == '/camera/camera/color/image_raw/compressed' and not r.problems, r.problems
     assert len(frames) == 51 and all(f.depth is not None for f in frames)
     assert main(['transcode', str(src), str(tmp_path / 'bad'), '--lens', 'plumb_bob:0.1']) == 2
+
+
+def test_the_size_of_a_compressed_image_is_read_from_its_header_without_decoding():
+    from p2r_ros.io.transcode import jpeg_message
+
+    rgb = _textured(96, 128)
+    assert images.encoded_size(jpeg_message(rgb)[1]) == (96, 128)
+    fmt, data = images.compressed_depth_message(np.ones((40, 50), np.float32))
+    assert images.encoded_size(data[images.COMPRESSED_DEPTH_HEADER.size:]) == (40, 50)
+    assert images.encoded_size(b'not an image') == (0, 0)
+
+
+def test_a_huge_compressed_frame_is_refused_by_its_header_before_any_decoding():
+    """A 12-megapixel jpeg on the executor thread: its SOF header says so, and it is refused (counted, named) without
+    being decoded."""
+    import struct
+
+    from test_live import Sink
+
+    from p2r_ros.live import LivePipeline
+
+    # The JPEG markers of a 4000x3000 image, and nothing else: decoding it would fail, reading its size does not.
+    fake = b'\xff\xd8' + b'\xff\xe0' + struct.pack('>H', 16) + b'JFIF\0' + bytes(9) + \
+        b'\xff\xc0' + struct.pack('>HBHHB', 17, 8, 3000, 4000, 3) + bytes(9) + b'\xff\xd9'
+    assert images.encoded_size(fake) == (3000, 4000)
+    msg = SimpleNamespace(header=SimpleNamespace(stamp=SimpleNamespace(sec=1, nanosec=0), frame_id='cam'),
+                          format='jpeg', data=fake)
+    p = LivePipeline({'color_transport': 'compressed'}, sink=Sink(), threaded=False)
+    try:
+        p.push_compressed('color', msg)
+        assert p.counters.rejected['size'] == 1 and p.counters.frames_paired == 0
+    finally:
+        p.close()
