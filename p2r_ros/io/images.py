@@ -383,43 +383,46 @@ class RawCompressed:
     width: int = 0
 
 
-def _cdr_reader(buf: bytes | memoryview, what: str, msgtype: str) -> tuple[memoryview, Any]:
-    """A CDR message's bytes and a reader of its fields in order (``uint32()``, ``string()``, ``octet()``,
-    ``need(k)``, ``pos``)."""
-    mv = memoryview(buf).cast('B')
-    n = len(mv)
-    if n < 4 or mv[0] != 0 or mv[1] not in (0, 1):
-        msg = f'{what}: not a plain-CDR serialized {msgtype} (encapsulation {bytes(mv[:4]).hex()})'
-        raise InputError(msg)
-    u32 = struct.Struct(('<' if mv[1] == 1 else '>') + 'I')
+class _CdrReader:
+    """Reads a plain-CDR message's fields in order (``uint32()``, ``string()``, ``octet()``; ``need(k)``; ``pos``)."""
 
-    class Reader:
-        pos = 4  # CDR alignment counts from after the 4-byte encapsulation header
+    __slots__ = ('mv', 'n', 'u32', 'pos', 'what', 'msgtype')
 
-        def need(self, k: int) -> None:
-            if self.pos + k > n:
-                raise InputError(f'{what}: serialized {msgtype} ends after {n} bytes; the message is truncated')
+    def __init__(self, buf: bytes | memoryview, what: str, msgtype: str) -> None:
+        mv = memoryview(buf).cast('B')
+        if len(mv) < 4 or mv[0] != 0 or mv[1] not in (0, 1):
+            msg = f'{what}: not a plain-CDR serialized {msgtype} (encapsulation {bytes(mv[:4]).hex()})'
+            raise InputError(msg)
+        self.mv, self.n, self.what, self.msgtype = mv, len(mv), what, msgtype
+        self.u32 = _U32[mv[1]]
+        self.pos = 4  # CDR alignment counts from after the 4-byte encapsulation header
 
-        def uint32(self) -> int:
-            self.pos += (-(self.pos - 4)) % 4
-            self.need(4)
-            v = u32.unpack_from(mv, self.pos)[0]
-            self.pos += 4
-            return v
+    def need(self, k: int) -> None:
+        if self.pos + k > self.n:
+            raise InputError(f'{self.what}: serialized {self.msgtype} ends after {self.n} bytes; the message is '
+                             'truncated')
 
-        def string(self) -> str:
-            k = self.uint32()
-            self.need(k)
-            s = bytes(mv[self.pos:self.pos + k]).split(b'\0', 1)[0].decode('utf-8', 'replace')
-            self.pos += k
-            return s
+    def uint32(self) -> int:
+        self.pos += (-(self.pos - 4)) % 4
+        self.need(4)
+        v = self.u32.unpack_from(self.mv, self.pos)[0]
+        self.pos += 4
+        return v
 
-        def octet(self) -> int:
-            self.need(1)
-            self.pos += 1
-            return mv[self.pos - 1]
+    def string(self) -> str:
+        k = self.uint32()
+        self.need(k)
+        s = bytes(self.mv[self.pos:self.pos + k]).split(b'\0', 1)[0].decode('utf-8', 'replace')
+        self.pos += k
+        return s
 
-    return mv, Reader()
+    def octet(self) -> int:
+        self.need(1)
+        self.pos += 1
+        return self.mv[self.pos - 1]
+
+
+_U32 = {0: struct.Struct('>I'), 1: struct.Struct('<I')}  # by the encapsulation's byte-order flag
 
 
 def _stamp(r: Any) -> int:
@@ -437,7 +440,8 @@ def image_from_cdr(buf: bytes | memoryview, what: str = 'image') -> RawImage:
     Raises:
         InputError: the bytes are not a complete CDR Image.
     """
-    mv, r = _cdr_reader(buf, what, 'sensor_msgs/Image')
+    r = _CdrReader(buf, what, 'sensor_msgs/Image')
+    mv = r.mv
     stamp_ns = _stamp(r)
     frame_id = r.string()
     height, width = r.uint32(), r.uint32()
@@ -453,7 +457,8 @@ def image_from_cdr(buf: bytes | memoryview, what: str = 'image') -> RawImage:
 def compressed_from_cdr(buf: bytes | memoryview, what: str = 'compressed image') -> RawCompressed:
     """Parse a serialized ``sensor_msgs/msg/CompressedImage`` without copying or decoding its data; its size comes
     from the PNG or JPEG header (for compressedDepth, the PNG's behind the 12-byte header)."""
-    mv, r = _cdr_reader(buf, what, 'sensor_msgs/CompressedImage')
+    r = _CdrReader(buf, what, 'sensor_msgs/CompressedImage')
+    mv = r.mv
     stamp_ns = _stamp(r)
     frame_id = r.string()
     fmt = r.string()
