@@ -10,11 +10,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from bagmaker import truncate_bag, without_topics
 from conftest import BAGS, TASKS, bag_summary
 
 from p2r_ros.cli.rescore import main as rescore_main
+from p2r_ros.core.reward import value_order_correlation
 
 
 def _read(path: Path) -> list[dict]:
@@ -44,7 +46,7 @@ def test_rows_and_ranks(results):
     for task, d in results.items():
         summary = _read(d / 'summary.csv')
         rewards = _read(d / 'rewards.csv')
-        assert list(summary[0]) == ['episode', 'path', 'dims', 'frames', 'return', 'rank', 'sim_return',
+        assert list(summary[0]) == ['episode', 'path', 'dims', 'frames', 'return', 'rank', 'voc', 'sim_return',
                                     'sim_success']
         assert {r['dims'] for r in summary} == {'3'}
         assert [int(r['rank']) for r in summary] == [1, 2, 3, 4]
@@ -56,6 +58,8 @@ def test_rows_and_ranks(results):
             assert [int(r['step']) for r in rows] == list(range(len(rows)))
             mean = sum(float(r['reward']) for r in rows) / len(rows)
             assert mean == pytest.approx(float(s['return']), rel=1e-9)
+            voc = value_order_correlation(np.array([float(r['reward']) for r in rows]))
+            assert float(s['voc']) == pytest.approx(voc, abs=1e-4) and -1.0 <= voc <= 1.0
         top = (d / 'top_k.txt').read_text().split()
         assert top == [s['path'] for s in summary[:2]]
 
