@@ -159,7 +159,8 @@ SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
               'equidistant) from every frame, colour, depth and mask, before it is scored, as image_proc\'s rectify '
               'does (K stays); an unknown model with non-zero coefficients is refused.'),
     ParamSpec('depth_occlusion', False, 'With depth: a tracked point whose surface is suddenly nearer the camera (an '
-              'arm passing over it) is hidden and held where it was, instead of dragged along.'),
+              'arm passing over it) is hidden and held where it was, instead of dragged along (lk and ptrack; cotracker, whose '
+              'chunks lag the frames, is not gated).'),
     ParamSpec('depth_occlusion_m', 0.03, 'depth_occlusion: a surface this much nearer than the point (plus '
               'depth_occlusion_fraction of its depth) covers it.', low=0.001, high=1.0, unit='m'),
     ParamSpec('depth_occlusion_fraction', 0.02, 'The part of depth_occlusion_m that grows with depth.', low=0.0,

@@ -36,7 +36,7 @@ from p2r_ros.core.types import DemoTracks, Frame
 from p2r_ros.core.views import check_pose, transform_matrix
 from p2r_ros.errors import InputError, P2RError
 from p2r_ros.io import images
-from p2r_ros.io.bag import COMPRESSED_TYPE, IMAGE_TYPE, CameraTopics
+from p2r_ros.io.bag import COMPRESSED_TYPE, IMAGE_TYPE, CameraTopics, compressed_topic
 from p2r_ros.io.demo_source import check_demo_source, load_demo
 from p2r_ros.io.presets import preset_topics
 from p2r_ros.io.sync import DROP_CAUSES, PairedFrame, StampPairer
@@ -303,7 +303,7 @@ class LivePipeline:
         ``color_transport`` / ``depth_transport`` say."""
         topic = self.topics.of(role)
         transport = {'color': self._node_cfg.color_transport, 'depth': self._node_cfg.depth_transport}.get(role, 'raw')
-        return topic if transport == 'raw' else f'{topic.rstrip("/")}/{transport}'
+        return topic if transport == 'raw' else compressed_topic(topic, role)
 
     def push(self, role: str, payload: Any, stamp_ns: int | None = None) -> None:
         """A message of ``role`` ('color', 'depth' or 'mask'): serialized ``sensor_msgs/Image`` CDR bytes
@@ -335,13 +335,19 @@ class LivePipeline:
             self._reject('message', f'message dropped: {err}')
             return
         h, w = payload.shape[:2] if isinstance(payload, np.ndarray) else (int(payload.height), int(payload.width))
-        if h * w > self._node_cfg.max_image_pixels:
-            self._reject('size', f'an image of {w}x{h} px ({h * w / 1e6:.1f} megapixels) on {topic} is refused: more '
-                                 f'than max_image_pixels = {self._node_cfg.max_image_pixels}; give the camera a lower '
-                                 'resolution, or raise max_image_pixels')
+        if too_big := self._too_big(h, w, topic):
+            self._reject('size', too_big)
             return
         if role == 'color' or role in self._pairer.needs:
             self._take(self._pairer.add(role, stamp_ns, payload, now))
+
+    def _too_big(self, h: int, w: int, topic: str) -> str:
+        """Why an image of ``h`` x ``w`` px on ``topic`` is refused (more than ``max_image_pixels``), or ''."""
+        limit = self._node_cfg.max_image_pixels
+        if h * w <= limit:
+            return ''
+        return (f'an image of {w}x{h} px ({h * w / 1e6:.1f} megapixels) on {topic} is refused: more than '
+                f'max_image_pixels = {limit}; give the camera a lower resolution, or raise max_image_pixels')
 
     def camera_info(self, msg: Any) -> None:
         """A ``sensor_msgs/CameraInfo``-like message (``k``), or a ``(3, 3)`` K in pixels."""
@@ -723,7 +729,7 @@ class LivePipeline:
             if role != 'color' and role not in self._pairer.needs:
                 continue
             base, now = self.topics.of(role), self.subscribed(role)
-            sub = f'{base.rstrip("/")}/{packed}'
+            sub = compressed_topic(base, role)
             if now == base and COMPRESSED_TYPE in known.get(sub, ()):
                 return f'a CompressedImage publisher is on {sub}; set {param}: {packed}'
             if now == base and COMPRESSED_TYPE in known.get(base, ()):
@@ -742,9 +748,8 @@ class LivePipeline:
                                     self.subscribed('color'))
         if isinstance(rgb, images.RawCompressed):
             rgb = images.compressed_color_to_rgb(rgb, self.subscribed('color'))
-            if rgb.shape[0] * rgb.shape[1] > self._node_cfg.max_image_pixels:
-                raise InputError(f'a colour image of {rgb.shape[1]}x{rgb.shape[0]} px on {self.subscribed("color")} '
-                                 f'is more than max_image_pixels = {self._node_cfg.max_image_pixels}')
+            if too_big := self._too_big(*rgb.shape[:2], self.subscribed('color')):  # its header did not say
+                raise InputError(too_big)
         elif not isinstance(rgb, np.ndarray):
             rgb = images.color_to_rgb(rgb, t.color)
         if isinstance(depth, images.RawCompressed):
@@ -753,13 +758,8 @@ class LivePipeline:
             depth = images.depth_to_metres(depth, t.depth)
         if mask is not None and not isinstance(mask, np.ndarray):
             mask = images.mask_to_bool(mask, t.agent_mask)
-        if depth is not None and depth.shape != rgb.shape[:2]:
-            from p2r_ros.io.presets import aligned_depth_hint
-
-            hint = aligned_depth_hint(t.color)
-            raise InputError(f'depth on {self.subscribed("depth")} is {depth.shape[1]}x{depth.shape[0]} px but colour is '
-                             f'{rgb.shape[1]}x{rgb.shape[0]} px: it is not registered to colour; subscribe to the depth '
-                             'aligned to colour' + (f' ({hint})' if hint else ' (depth_image_proc register)'))
+        if depth is not None:
+            images.check_same_size(depth, rgb, 'depth', self.subscribed('depth'), t.color)
         pose = self._camera_pose
         model: images.CameraModel | None = paired.info
         if model is not None and model.distorted and self._scorer_cfg.undistort:

@@ -96,7 +96,8 @@ class Bench:
         #: driver's image_transport topics) instead of the raw Images.
         self.compressed = compressed
         self.pub_packed = (self.node.create_publisher(CompressedImage, '/camera/color/image_raw/compressed', qos),
-                           self.node.create_publisher(CompressedImage, '/camera/depth/image_raw/compressedDepth', qos))
+                           self.node.create_publisher(CompressedImage, '/camera/depth/image_raw/compressedDepth', qos)) \
+            if compressed else ()
         self.msgs = []
         for f in frames:
             pair = []

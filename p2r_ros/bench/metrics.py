@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from p2r_ros.core.reward import spearman  # noqa: F401  (the benches' Spearman is the core's, which VOC uses too)
+
 
 def average_precision(scores: np.ndarray, labels: np.ndarray) -> float:
     """Area under the precision-recall curve of ``scores`` ranking positives (``labels`` True) first.
@@ -25,17 +27,6 @@ def average_precision(scores: np.ndarray, labels: np.ndarray) -> float:
     recall = tp / y.sum()
     prev_recall = np.r_[0.0, recall[:-1]]
     return float(np.sum((recall - prev_recall) * precision))
-
-
-def spearman(a: np.ndarray, b: np.ndarray) -> float:
-    """Spearman rank correlation (average ranks for ties); NaN for fewer than 3 pairs or a constant."""
-    from scipy.stats import spearmanr
-
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    ok = np.isfinite(a) & np.isfinite(b)
-    if ok.sum() < 3 or np.ptp(a[ok]) == 0 or np.ptp(b[ok]) == 0:
-        return float('nan')
-    return float(spearmanr(a[ok], b[ok]).statistic)
 
 
 def resample(values: np.ndarray, n: int = 50) -> np.ndarray:

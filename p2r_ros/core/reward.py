@@ -226,17 +226,17 @@ def episode_return(rewards: np.ndarray) -> float:
     return float(np.nansum(r) / r.size)
 
 
-def _average_ranks(x: np.ndarray) -> np.ndarray:
-    """Ranks ``0 .. n-1`` of ``x``, ties sharing their mean rank."""
-    order = np.argsort(x, kind='stable')
-    ranks = np.empty(len(x), np.float64)
-    sx = x[order]
-    start = 0
-    for end in range(1, len(x) + 1):
-        if end == len(x) or sx[end] != sx[start]:
-            ranks[order[start:end]] = (start + end - 1) / 2.0
-            start = end
-    return ranks
+
+def spearman(a: np.ndarray, b: np.ndarray) -> float:
+    """Spearman rank correlation (average ranks for ties) over the pairs where both are finite; NaN for fewer than 3
+    such pairs or a constant."""
+    from scipy.stats import spearmanr
+
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    ok = np.isfinite(a) & np.isfinite(b)
+    if ok.sum() < 3 or np.ptp(a[ok]) == 0 or np.ptp(b[ok]) == 0:
+        return float('nan')
+    return float(spearmanr(a[ok], b[ok]).statistic)
 
 
 def value_order_correlation(rewards: np.ndarray) -> float:
@@ -246,10 +246,4 @@ def value_order_correlation(rewards: np.ndarray) -> float:
     truth (GVL, Ma et al. 2024). NaN rewards are left out; NaN with fewer than 3 finite rewards or a constant curve.
     """
     r = np.asarray(rewards, np.float64)
-    t = np.flatnonzero(np.isfinite(r)).astype(np.float64)
-    r = r[np.isfinite(r)]
-    if len(r) < 3 or np.all(r == r[0]):
-        return float('nan')
-    a, b = _average_ranks(r), _average_ranks(t)
-    a, b = a - a.mean(), b - b.mean()
-    return float((a * b).sum() / np.sqrt((a * a).sum() * (b * b).sum()))
+    return spearman(r, np.arange(len(r), dtype=np.float64))

@@ -399,7 +399,8 @@ class DepthOcclusionGate:
 
 
 def gate_by_depth(tracker: PointTracker, config: Any) -> PointTracker:
-    """``tracker`` behind a :class:`DepthOcclusionGate` when ``config.depth_occlusion`` is on, else itself."""
+    """``tracker`` behind a :class:`DepthOcclusionGate` when ``config.depth_occlusion`` is on, else itself. A tracker
+    that cannot be put back on a point (no ``correct``: cotracker, whose chunks lag the frames) is not gated."""
     if not getattr(config, 'depth_occlusion', False) or not hasattr(tracker, 'correct'):
         return tracker
     return DepthOcclusionGate(tracker, tolerance_m=config.depth_occlusion_m,

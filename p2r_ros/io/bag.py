@@ -39,6 +39,12 @@ TRANSPORTS = ('auto', 'raw', 'compressed')
 COMPRESSED_SUBTOPIC = {'color': 'compressed', 'depth': 'compressedDepth', 'mask': 'compressed'}
 
 
+def compressed_topic(topic: str, role: str) -> str:
+    """image_transport's compressed subtopic of a stream's raw ``topic`` (``<topic>/compressed``,
+    ``<topic>/compressedDepth`` for depth)."""
+    return f'{topic.rstrip("/")}/{COMPRESSED_SUBTOPIC[role]}'
+
+
 @dataclass(frozen=True)
 class CameraTopics:
     """Topic names of a camera: in a bag ("" turns an optional one off), or live (as resolved, for messages).
@@ -295,7 +301,7 @@ class BagFrameReader:
         subtopic of it (``<topic>/compressed``, ``<topic>/compressedDepth``), as ``topics.transport`` prefers."""
         topic = self.topics.of(role)
         raw = self._connections(topic)
-        sub = f'{topic.rstrip("/")}/{COMPRESSED_SUBTOPIC[role]}'
+        sub = compressed_topic(topic, role)
         packed = [c for c in self._connections(sub) if c.msgtype == COMPRESSED_TYPE]
         pick = self.topics.transport
         if pick == 'raw' or not packed or (pick == 'auto' and raw):
@@ -313,7 +319,7 @@ class BagFrameReader:
         given = self.topics
         color_topic, color = self._stream('color')
         if not color:
-            sub = '' if given.transport == 'raw' else f' (nor {color_topic.rstrip("/")}/compressed)'
+            sub = '' if given.transport == 'raw' else f' (nor {compressed_topic(given.color, "color")})'
             msg = (f'bag {self.path} has no topic {given.color}{sub}; its topics are '
                    f'{", ".join(self.topic_names) or "none"}. Pass the colour topic with --color-topic')
             raise BagError(msg)
@@ -389,10 +395,15 @@ class BagFrameReader:
         for role, conns in streams:
             if not conns or not self.frame_count or self._paired[role]:
                 continue
-            some = f'bag {self.path}: some frames on {t.color} have no {role} within {tol / 1e9:.3f} s on {t.of(role)}'
+            some = f'bag {self.path}: {self._some_lack(role)}'
             self.problems = [p for p in self.problems if p != some]
             self._problem(f'no frame on {t.color} has {role}: no message on {t.of(role)} could be paired with one '
                           f'(within {tol / 1e9:.3f} s)')
+
+    def _some_lack(self, role: str) -> str:
+        """The problem of frames that found no ``role`` ('depth' or 'mask') to pair with."""
+        t = self.topics
+        return f'some frames on {t.color} have no {role} within {self.tolerance_ns / 1e9:.3f} s on {t.of(role)}'
 
     def _transforms(self) -> list[tuple[str, str, np.ndarray]]:
         """The ``(parent, child, parent_T_child)`` edges on :attr:`tf_topic` (read ahead of the frames)."""
@@ -439,7 +450,7 @@ class BagFrameReader:
                     else images.color_to_rgb(msg, conn.topic))
         if role == 'depth':
             if compressed:
-                return images.compressed_depth_to_metres(msg, conn.topic) if images.is_compressed_depth(msg) \
+                return images.compressed_depth_to_metres(msg, conn.topic) if images.is_compressed_depth(msg.format) \
                     else images.compressed_to_array(msg, conn.topic).astype(np.float32) / 1000.0
             return images.depth_to_metres(msg, conn.topic)
         if role == 'mask':
@@ -449,7 +460,7 @@ class BagFrameReader:
 
     def _frame(self, paired: PairedFrame) -> Frame:
         """The :class:`Frame` of a paired colour image; what could not be paired is a problem."""
-        t, tol = self.topics, self.tolerance_ns
+        t = self.topics
         rgb = paired.color
         model: images.CameraModel | None = paired.info
         rectify = self.undistort and model is not None and model.distorted
@@ -457,7 +468,7 @@ class BagFrameReader:
                       stamp_ns=paired.stamp_ns, camera_pose=self.camera_pose, camera_frame=self.camera_frame)
         for role, topic in (('depth', t.depth), ('mask', t.agent_mask)):
             if role in paired.missing:
-                self._problem(f'some frames on {t.color} have no {role} within {tol / 1e9:.3f} s on {topic}')
+                self._problem(self._some_lack(role))
                 continue
             arr = paired.depth if role == 'depth' else paired.mask
             if arr is None:
@@ -466,13 +477,10 @@ class BagFrameReader:
                 self._problem(f'no camera_info on {t.camera_info} came before some frames with depth; depth '
                               'is dropped for those frames')
                 continue
-            if arr.shape != rgb.shape[:2]:
-                from p2r_ros.io.presets import aligned_depth_hint
-
-                hint = aligned_depth_hint(t.color) if role == 'depth' else ''
-                self._problem(f'{topic} is {arr.shape[1]}x{arr.shape[0]} px but {t.color} is '
-                              f'{rgb.shape[1]}x{rgb.shape[0]} px: not registered to colour; {role} is dropped for those '
-                              f'frames' + (f'. The depth registered to this colour is on {hint}' if hint else ''))
+            try:
+                images.check_same_size(arr, rgb, role, topic, t.color)
+            except InputError as err:
+                self._problem(f'{err}; {role} is dropped for those frames')
                 continue
             self._paired[role] += 1
             if rectify:

@@ -114,9 +114,10 @@ def mask_to_bool(msg: Any, what: str = 'agent mask') -> np.ndarray:
 COMPRESSED_DEPTH_HEADER = struct.Struct('<iff')
 
 
-def is_compressed_depth(msg: Any) -> bool:
-    """Whether a CompressedImage is compressed_depth_image_transport's (its format names ``compressedDepth``)."""
-    return 'compresseddepth' in str(msg.format).lower()
+def is_compressed_depth(fmt: str) -> bool:
+    """Whether a CompressedImage of ``format`` ``fmt`` is compressed_depth_image_transport's (it names
+    ``compressedDepth``)."""
+    return 'compresseddepth' in str(fmt).lower()
 
 
 def _compressed_depth_parts(msg: Any, what: str) -> tuple[str, float, float, np.ndarray]:
@@ -208,7 +209,7 @@ def compressed_depth_message(depth: np.ndarray, encoding: str = '16UC1', *, dept
 def compressed_to_array(msg: Any, what: str = 'compressed image') -> np.ndarray:
     """sensor_msgs/CompressedImage (jpeg/png) to ``(H, W, 3) uint8`` RGB or ``(H, W)`` for mono/16-bit."""
     data = np.frombuffer(memoryview(msg.data), dtype=np.uint8)
-    if is_compressed_depth(msg):
+    if is_compressed_depth(msg.format):
         msg_ = (f'{what} is compressedDepth ({msg.format!r}), a depth image; it is read on the depth topic '
                 '(depth_transport compressedDepth)')
         raise InputError(msg_)
@@ -271,11 +272,16 @@ class CameraModel:
         ``nearest``, so that no depth mixes two surfaces). Pixels that map outside the image are 0 (no return)."""
         if img is None or not self.distorted:
             return img
-        mx, my = self._map(*img.shape[:2])
-        src = img.astype(np.uint8) if img.dtype == bool else img
-        out = cv2.remap(src, mx, my, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
-                        borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        return out > 0 if img.dtype == bool else out
+        return remap_image(img, self._map(*img.shape[:2]), nearest=nearest)
+
+
+def remap_image(img: np.ndarray, maps: tuple[np.ndarray, np.ndarray], *, nearest: bool) -> np.ndarray:
+    """``cv2.remap`` of a colour, depth or bool image by ``(map_x, map_y)``: bilinear, or ``nearest`` (depth, masks);
+    pixels that map outside the image are 0."""
+    src = img.astype(np.uint8) if img.dtype == bool else img
+    out = cv2.remap(src, *maps, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                    borderValue=0)
+    return out > 0 if img.dtype == bool else out
 
 
 def camera_model(msg: Any, what: str = 'camera_info') -> CameraModel:
@@ -464,8 +470,12 @@ def compressed_from_cdr(buf: bytes | memoryview, what: str = 'compressed image')
     fmt = r.string()
     size = r.uint32()
     r.need(size)
-    data = mv[r.pos:r.pos + size]
-    skip = COMPRESSED_DEPTH_HEADER.size if 'compresseddepth' in fmt.lower() else 0
+    return _raw_compressed(stamp_ns, frame_id, fmt, mv[r.pos:r.pos + size])
+
+
+def _raw_compressed(stamp_ns: int, frame_id: str, fmt: str, data: memoryview) -> RawCompressed:
+    """A :class:`RawCompressed` with its size from the PNG or JPEG header (compressedDepth: behind its header)."""
+    skip = COMPRESSED_DEPTH_HEADER.size if is_compressed_depth(fmt) else 0
     h, w = encoded_size(data[skip:])
     return RawCompressed(stamp_ns=stamp_ns, frame_id=frame_id, format=fmt, data=data, height=h, width=w)
 
@@ -504,10 +514,23 @@ def compressed_message(msg: Any, what: str = 'compressed image') -> RawCompresse
         raise InputError(f'{what}: not a sensor_msgs/CompressedImage (it has no header, format or data)')
     data = memoryview(bytes(msg.data) if not isinstance(msg.data, (bytes, bytearray, memoryview, np.ndarray))
                       else msg.data).cast('B')
-    skip = COMPRESSED_DEPTH_HEADER.size if 'compresseddepth' in str(msg.format).lower() else 0
-    h, w = encoded_size(data[skip:])
-    return RawCompressed(stamp_ns=int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec),
-                         frame_id=str(header.frame_id), format=str(msg.format), data=data, height=h, width=w)
+    return _raw_compressed(int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec), str(header.frame_id),
+                           str(msg.format), data)
+
+
+def check_same_size(arr: np.ndarray, rgb: np.ndarray, role: str, topic: str, color_topic: str) -> None:
+    """Refuse a depth image (or mask) of another size than colour's: it is not registered to colour. For depth, the
+    reason names the aligned topic of the driver whose colour topic this is."""
+    if arr.shape[:2] == rgb.shape[:2]:
+        return
+    from p2r_ros.io.presets import aligned_depth_hint
+
+    hint = aligned_depth_hint(color_topic) if role == 'depth' else ''
+    msg = (f'{topic} is {arr.shape[1]}x{arr.shape[0]} px but {color_topic} is {rgb.shape[1]}x{rgb.shape[0]} px: it is '
+           f'not registered to colour' + ('; subscribe to the depth aligned to colour' +
+                                         (f' ({hint})' if hint else ' (depth_image_proc register)')
+                                         if role == 'depth' else ''))
+    raise InputError(msg)
 
 
 def check_registered(depth_frame: str, color_frame: str, depth_topic: str, color_topic: str) -> None:

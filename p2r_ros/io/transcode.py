@@ -15,7 +15,7 @@ import numpy as np
 
 from p2r_ros.errors import BagError, InputError
 from p2r_ros.io import images
-from p2r_ros.io.bag import (COMPRESSED_SUBTOPIC, COMPRESSED_TYPE, IMAGE_TYPE, CameraTopics, make_image_msg, open_writer,
+from p2r_ros.io.bag import (COMPRESSED_TYPE, IMAGE_TYPE, CameraTopics, compressed_topic, make_image_msg, open_writer,
                             typestore)
 
 
@@ -70,10 +70,7 @@ def transcode_bag(src: str | Path, dst: str | Path, *, topics: CameraTopics = Ca
         if 'map' not in maps:
             raise BagError(f'bag {src}: an image came before any camera_info on {topics.camera_info}; the distortion '
                            'needs its K')
-        src_arr = arr.astype(np.uint8) if arr.dtype == bool else arr
-        out = cv2.remap(src_arr, *maps['map'], cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
-                        borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        return out > 0 if arr.dtype == bool else out
+        return images.remap_image(arr, maps['map'], nearest=nearest)
 
     writer = open_writer(dst)
     with writer:
@@ -88,8 +85,8 @@ def transcode_bag(src: str | Path, dst: str | Path, *, topics: CameraTopics = Ca
                         conns[(c.id, 'raw')] = writer.add_connection(name, c.msgtype, msgdef=c.msgdef.data,
                                                                      rihs01=c.digest, typestore=ts)
                     if image and compress:
-                        conns[(c.id, 'packed')] = writer.add_connection(
-                            f'{name.rstrip("/")}/{COMPRESSED_SUBTOPIC[role]}', COMPRESSED_TYPE, typestore=ts)
+                        conns[(c.id, 'packed')] = writer.add_connection(compressed_topic(name, role), COMPRESSED_TYPE,
+                                                                        typestore=ts)
                 infos = [c for c in reader.connections if roles.get(c.topic) == 'info']
                 if distortion is not None and infos:  # the map needs K before the first image
                     for c, _, raw in reader.messages(connections=infos):
