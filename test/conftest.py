@@ -27,11 +27,13 @@ def bag_summary(path: Path) -> dict:
 
 @pytest.fixture(scope='session', autouse=True)
 def compiled_kernels() -> None:
-    """Compile the numba kernels once, before any test: on a fresh clone the first compile takes seconds,
-    and the nodes and CLIs that tests start in other processes then load them from the on-disk cache."""
+    """Compile the numba kernels once, before any test, as offline scoring uses them: on a fresh clone the first
+    compile takes seconds, and the CLIs that tests start in other processes then load them from the on-disk
+    cache. (In-process tests of the live pipeline then run the compiled kernels too; the node's own processes
+    run the numpy ones, and the tests that compare live with offline rewards compare the two.)"""
     from p2r_ros.core import kernels
 
-    kernels.warm_up()
+    kernels.use_compiled()
 
 
 @pytest.fixture(scope='session')

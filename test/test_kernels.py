@@ -1,4 +1,5 @@
-"""The compiled per-frame kernels against plain numpy statements of the same computation."""
+"""The per-frame kernels: numpy statements (the default) and numba loops (``kernels.use_compiled``), each against
+plain statements of the computation, and the two against each other bit for bit."""
 
 from __future__ import annotations
 
@@ -98,9 +99,71 @@ def test_hide_drifted_is_normalized_cross_correlation():
     assert v[0]  # two flat patches correlate 1
 
 
-def test_warm_up_compiles_what_the_pipeline_calls(scene):
+def _both(call):
+    """``call(module)`` with the numpy kernels and with the compiled ones."""
+    from p2r_ros.core import kernels_compiled
+
+    return call(kernels), call(kernels_compiled)
+
+
+def _hidden(module, idx, ref, ref_norm, patches):
+    visible = np.ones(len(ref), bool)
+    module.hide_drifted(visible, idx, ref, ref_norm, patches, 0.5)
+    return visible
+
+
+def test_numpy_and_compiled_kernels_agree_bit_for_bit(scene):
     depth, pts, K = scene
-    kernels.warm_up()
+    rng = np.random.default_rng(11)
+    for d in (depth, np.where(np.isnan(depth), 0, depth)):
+        for p in (pts, pts.astype(np.float64), pts[:1], pts[:0]):
+            a, b = _both(lambda m: m.sample_depth(d, p.astype(np.float64), 0.5, 2.5, 2))
+            np.testing.assert_array_equal(a, b)
+            hold = rng.normal(size=(len(p), 3))
+            for keep in (hold, np.zeros((0, 3))):
+                a, b = _both(lambda m: m.lift(d, K, p, 0.05, 10.0, 2, keep))
+                np.testing.assert_array_equal(a, b)
+    for p in (pts, pts[3:], np.full((2, 2), np.nan, np.float32), pts[3:4]):
+        a, b = _both(lambda m: m.window(p, 10, 4, 50, 40))
+        assert a == b
+    n = 200
+    prev = rng.uniform(-2, 52, (n, 2)).astype(np.float32)
+    prev[0] = np.nan
+    p1 = (prev + rng.normal(0, 2, (n, 2))).astype(np.float32).reshape(-1, 1, 2)
+    p0r = (prev + rng.normal(0, 0.7, (n, 2))).astype(np.float32).reshape(-1, 1, 2)
+    st1, st2 = (rng.random((n, 1)) > 0.1).astype(np.uint8), (rng.random((n, 1)) > 0.1).astype(np.uint8)
+    (na, va), (nc, vc) = _both(lambda m: m.lk_verdict(prev, p1, p0r, st1, st2, 3, 2, 50, 40, 1.0))
+    np.testing.assert_array_equal(na, nc)
+    np.testing.assert_array_equal(va, vc)
+    ref = rng.normal(0, 20, (n, 49)).astype(np.float32)
+    ref[:5] = 0  # flat
+    ref = ref - ref.mean(axis=1, keepdims=True)
+    ref_norm = np.sqrt((ref * ref).sum(axis=1)).astype(np.float32)
+    patches = (ref.reshape(n, 7, 7) + rng.normal(0, 25, (n, 7, 7))).astype(np.float32)
+    patches[:3] = 4.0
+    idx = np.arange(n)
+    va, vc = _both(lambda m: _hidden(m, idx, ref, ref_norm, patches))
+    np.testing.assert_array_equal(va, vc)
+    assert 0 < va.sum() < n
+
+
+def test_the_node_runs_without_numba():
+    """The live node keeps the numpy kernels: numba and LLVM (about 120 MB) are not loaded with it."""
+    import subprocess
+    import sys
+
+    code = ('import sys, p2r_ros.node, p2r_ros.live, p2r_ros.core.episode, p2r_ros.core.kernels as k; '
+            'print(k.compiled(), "numba" in sys.modules)')
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.split() == ['False', 'False'], out.stdout + out.stderr
+
+
+def test_warm_up_compiles_what_the_pipeline_calls(scene):
+    from p2r_ros.core import kernels_compiled
+
+    depth, pts, K = scene
+    assert kernels.use_compiled() and kernels.compiled()
+    assert kernels.lift is kernels_compiled.lift
     view = depth.copy()
     view.flags.writeable = False  # as the node's zero-copy 32FC1 depth
     before = len(kernels.lift.signatures), len(kernels.sample_depth.signatures)

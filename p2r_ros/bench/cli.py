@@ -139,6 +139,8 @@ def main(argv: list[str] | None = None) -> int:
     npth = sub.add_parser('node-path', help="per-frame cost of the node's receive and worker path (no DDS)")
     npth.add_argument('--cache', default='.cache/bench/latency')
     npth.add_argument('--json', default=None)
+    npth.add_argument('--kernels', choices=('numpy', 'compiled'), default='numpy',
+                      help="the per-frame kernels: the node's numpy statements (default) or offline scoring's numba loops")
     vs = sub.add_parser('view-start', help='episode start at 640x480: the demo\'s camera vs a calibrated other one')
     vs.add_argument('--cache', default='.cache/bench/latency')
     vs.add_argument('--repeats', type=int, default=5)
@@ -248,6 +250,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.cmd == 'node-path':
         from p2r_ros.bench.latency import node_path
+        from p2r_ros.core import kernels
+
+        if args.kernels == 'compiled':
+            kernels.use_compiled()
 
         res = node_path(Path(args.cache))
         print(json.dumps(res, indent=1))

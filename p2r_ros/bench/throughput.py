@@ -62,7 +62,7 @@ def rescoring(bags: list[Path], demo_npz: Path, workers: int, config: Any = None
     if workers <= 1:
         from p2r_ros.core import kernels
 
-        kernels.warm_up()  # as each pool worker does when it starts
+        kernels.use_compiled()  # as each pool worker does when it starts
         t0 = time.perf_counter()
         n = sum(r.frames for r in run_local(jobs, 1))
         return n, time.perf_counter() - t0, 0.0

@@ -75,10 +75,8 @@ class EpisodeScorer:
         self._reset()
 
     def warm_up(self, *, cross_view: bool = True) -> None:
-        """Do ahead of the first episode what its start would otherwise wait for: compile (or load) the
-        per-frame kernels, build ``cross_view_matcher`` (with ``cross_view``; :attr:`cross_view_note` says when it
+        """Do ahead of the first episode what its start would otherwise wait for: build ``cross_view_matcher`` (with ``cross_view``; :attr:`cross_view_note` says when it
         cannot be), and let the matchers prepare the demo's first frame (its features, when they keep any)."""
-        kernels.warm_up()
         cross = self.cross_view_matcher()[0] if cross_view else self.matcher
         for matcher in (self.matcher,) if cross is self.matcher else (self.matcher, cross):
             prepare = getattr(matcher, 'prepare_demo', None)

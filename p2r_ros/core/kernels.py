@@ -1,121 +1,102 @@
-"""Compiled (numba) loops for the per-frame work of tracking and lifting.
+"""The per-frame kernels of tracking and lifting: depth sampling, lifting, the Lucas-Kanade window, its
+forward-backward verdict and the drift check.
 
-Each frame of each episode runs this code on tens of points: in numpy, the per-call overhead of a
-few dozen small array operations cost more than Lucas-Kanade itself. Here each piece is one loop.
-The functions are compiled on first use and cached on disk (``cache=True``); :func:`warm_up`
-compiles or loads them all ahead of time, so that no episode start waits for the compiler.
+Two implementations give the same results bit for bit (``test/test_kernels.py`` checks each against the
+other): numpy statements here, the default, and the same work as numba loops
+(:mod:`p2r_ros.core.kernels_compiled`), which :func:`use_compiled` switches to. The loops save about
+0.1 ms a frame, which counts when a rescoring worker scores thousands of frames a second, and cost a process
+about 120 MB (numba and LLVM), which counts on a robot's computer. So offline scoring (:func:`score_episode
+<p2r_ros.rescore.score_episode>`, the benches) compiles them, and the live node keeps numpy: at 30 Hz, 0.1 ms
+is 0.3 % of a frame.
 
-Callers use the documented wrappers in :mod:`p2r_ros.core.geometry` and :mod:`p2r_ros.core.track`.
+Callers use the documented wrappers in :mod:`p2r_ros.core.geometry` and :mod:`p2r_ros.core.track`, which
+call these through the module (``kernels.lift(...)``), so that :func:`use_compiled` reaches them.
 """
 
 from __future__ import annotations
 
+import functools
 import math
+import sys
 
-import numba as nb
 import numpy as np
 
-_JIT = dict(cache=True, nogil=True)
+_NO_DEPTH = 1e30  # sorts after every valid depth; never read for a window with a valid value
+_NAMES = ('sample_depth', 'lift', 'window', 'lk_verdict', 'hide_drifted')
 
 
-@nb.njit(**_JIT)
+@functools.lru_cache(maxsize=8)
+def _window_offsets(radius: int) -> np.ndarray:
+    """``(1, (2r+1)^2, 2)`` ``(du, dv)`` offsets of a square window, row-major."""
+    offs = np.arange(-radius, radius + 1)
+    return np.stack([np.tile(offs, len(offs)), np.repeat(offs, len(offs))], axis=1)[None]
+
+
 def sample_depth(depth: np.ndarray, points: np.ndarray, min_depth: float, max_depth: float,
                  radius: int) -> np.ndarray:
     """25th percentile of the valid depths in a ``(2r+1)^2`` window at each point (NaN where none)."""
     h, w = depth.shape
-    n = points.shape[0]
-    out = np.full(n, np.nan)
-    side = 2 * radius + 1
-    buf = np.empty(side * side)
-    for i in range(n):
-        u, v = points[i, 0], points[i, 1]
-        if not (math.isfinite(u) and math.isfinite(v)):
-            continue
-        cu = min(max(int(np.rint(u)), 0), w - 1)
-        cv = min(max(int(np.rint(v)), 0), h - 1)
-        cnt = 0
-        for dv in range(-radius, radius + 1):
-            y = min(max(cv + dv, 0), h - 1)
-            for du in range(-radius, radius + 1):
-                x = min(max(cu + du, 0), w - 1)
-                z = np.float64(depth[y, x])
-                if z > 0 and z >= min_depth and z <= max_depth:  # False for NaN and inf too
-                    q = cnt  # insertion into the sorted buffer (at most 25 values: no allocation)
-                    while q > 0 and buf[q - 1] > z:
-                        buf[q] = buf[q - 1]
-                        q -= 1
-                    buf[q] = z
-                    cnt += 1
-        if cnt == 0:
-            continue
-        last = cnt - 1
-        pos = 0.25 * last
-        lo = int(pos)
-        z0 = buf[lo]
-        out[i] = z0 + (buf[min(lo + 1, last)] - z0) * (pos - lo)  # linear, as np.percentile
-    return out
+    n = len(points)
+    finite = np.isfinite(points).all(axis=1)
+    top = (w - 1, h - 1)
+    centre = np.minimum(np.maximum(np.rint(np.where(finite[:, None], points, 0.0)).astype(np.intp), 0), top)
+    uv = np.minimum(np.maximum(centre[:, None, :] + _window_offsets(radius), 0), top)
+    win = np.take(depth, uv[..., 1] * w + uv[..., 0]).astype(np.float64)
+    valid = (win > 0) & (win >= min_depth) & (win <= max_depth)  # False for NaN and inf too
+    counts = valid.sum(axis=1)
+    # Interpolated linearly, as np.percentile.
+    srt = np.sort(np.where(valid, win, _NO_DEPTH), axis=1)
+    last = np.maximum(counts - 1, 0)
+    pos = 0.25 * last
+    lo = pos.astype(np.intp)
+    rows = np.arange(n)
+    z = srt[rows, lo]
+    z = z + (srt[rows, np.minimum(lo + 1, last)] - z) * (pos - lo)
+    return np.where((counts > 0) & finite, z, np.nan)
 
 
-@nb.njit(**_JIT)
 def lift(depth: np.ndarray, K: np.ndarray, points: np.ndarray, min_depth: float, max_depth: float,
          radius: int, hold: np.ndarray) -> np.ndarray:
     """``(n, 3)`` camera-frame points; rows without depth are NaN, or ``hold``'s rows when it has n rows."""
     z = sample_depth(depth, points, min_depth, max_depth, radius)
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    n = points.shape[0]
-    out = np.empty((n, 3))
-    use_hold = hold.shape[0] == n
-    for i in range(n):
-        u, v = np.float64(points[i, 0]), np.float64(points[i, 1])
-        x = (u - cx) * z[i] / fx
-        y = (v - cy) * z[i] / fy
-        if use_hold and not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z[i])):
-            out[i, 0], out[i, 1], out[i, 2] = hold[i, 0], hold[i, 1], hold[i, 2]
-        else:
-            out[i, 0], out[i, 1], out[i, 2] = x, y, z[i]
+    pts = points.astype(np.float64)
+    out = np.empty((len(pts), 3))
+    out[:, 0] = (pts[:, 0] - K[0, 2]) * z / K[0, 0]
+    out[:, 1] = (pts[:, 1] - K[1, 2]) * z / K[1, 1]
+    out[:, 2] = z
+    if hold.shape[0] == len(pts):
+        bad = ~np.isfinite(out).all(axis=1)
+        out[bad] = hold[bad]
     return out
 
 
-@nb.njit(**_JIT)
 def window(points: np.ndarray, margin: int, scale: int, w: int, h: int) -> tuple[int, int, int, int]:
     """Bounding box of the finite points grown by ``margin``, its corner on a multiple of ``scale``."""
-    lo_x = lo_y = np.inf
-    hi_x = hi_y = -np.inf
-    for i in range(points.shape[0]):
-        u, v = points[i, 0], points[i, 1]
-        if math.isfinite(u) and math.isfinite(v):
-            lo_x, lo_y = min(lo_x, u), min(lo_y, v)
-            hi_x, hi_y = max(hi_x, u), max(hi_y, v)
-    if lo_x == np.inf:
-        return 0, 0, w, h
-    x0 = max(0, int(math.floor(lo_x)) - margin) // scale * scale
-    y0 = max(0, int(math.floor(lo_y)) - margin) // scale * scale
-    x1 = min(w, int(math.ceil(hi_x)) + margin + 1)
-    y1 = min(h, int(math.ceil(hi_y)) + margin + 1)
-    return x0, y0, x1, y1
+    lo, hi = points.min(axis=0), points.max(axis=0)  # NaN or inf where any point is not finite
+    if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
+        points = points[np.isfinite(points).all(axis=1)]
+        if len(points) == 0:
+            return 0, 0, w, h
+        lo, hi = points.min(axis=0), points.max(axis=0)
+    lo_x, lo_y = lo.tolist()
+    hi_x, hi_y = hi.tolist()
+    x0 = max(0, math.floor(lo_x) - margin) // scale * scale
+    y0 = max(0, math.floor(lo_y) - margin) // scale * scale
+    return x0, y0, min(w, math.ceil(hi_x) + margin + 1), min(h, math.ceil(hi_y) + margin + 1)
 
 
-@nb.njit(**_JIT)
 def lk_verdict(prev: np.ndarray, p1: np.ndarray, p0r: np.ndarray, st1: np.ndarray, st2: np.ndarray,
                x0: int, y0: int, w: int, h: int, fb_threshold: float) -> tuple[np.ndarray, np.ndarray]:
     """Forward positions in the full frame and which points pass the forward-backward and bounds checks."""
-    n = prev.shape[0]
-    new = np.empty((n, 2), np.float32)
-    visible = np.zeros(n, np.bool_)
-    ox, oy = np.float32(x0), np.float32(y0)
-    top_x, top_y = np.float32(w - 1), np.float32(h - 1)
-    thr = np.float32(fb_threshold)
-    for i in range(n):
-        nx, ny = p1[i, 0, 0] + ox, p1[i, 0, 1] + oy
-        new[i, 0], new[i, 1] = nx, ny
-        dx, dy = p0r[i, 0, 0] + ox - prev[i, 0], p0r[i, 0, 1] + oy - prev[i, 1]
-        fb = np.float32(math.sqrt(dx * dx + dy * dy))
-        inside = nx >= 0 and ny >= 0 and nx <= top_x and ny <= top_y  # False for NaN
-        visible[i] = st1[i, 0] != 0 and st2[i, 0] != 0 and fb < thr and inside
+    off = np.array([x0, y0], np.float32)
+    new = p1.reshape(-1, 2) + off
+    d = p0r.reshape(-1, 2) + off - prev
+    fb = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
+    inside = (new[:, 0] >= 0) & (new[:, 1] >= 0) & (new[:, 0] <= np.float32(w - 1)) & (new[:, 1] <= np.float32(h - 1))
+    visible = (st1[:, 0] != 0) & (st2[:, 0] != 0) & (fb < np.float32(fb_threshold)) & inside  # NaN: False
     return new, visible
 
 
-@nb.njit(**_JIT)
 def hide_drifted(visible: np.ndarray, idx: np.ndarray, ref: np.ndarray, ref_norm: np.ndarray,
                  patches: np.ndarray, threshold: float) -> None:
     """Mark ``visible[idx[j]]`` False where patch ``j`` correlates below ``threshold`` with its reference.
@@ -123,40 +104,35 @@ def hide_drifted(visible: np.ndarray, idx: np.ndarray, ref: np.ndarray, ref_norm
     ``ref``: ``(n, k)`` mean-free reference patches and ``ref_norm`` their norms; ``patches``: ``(m, s, s)``
     for the points ``idx``. Two flat patches correlate 1.
     """
-    k = patches.shape[1] * patches.shape[2]
-    for j in range(idx.shape[0]):
-        i = idx[j]
-        p = patches[j].ravel()
-        mean = 0.0
-        for t in range(k):
-            mean += p[t]
-        mean /= k
-        dot = 0.0
-        nb2 = 0.0
-        for t in range(k):
-            c = p[t] - mean
-            dot += ref[i, t] * c
-            nb2 += c * c
-        norm = math.sqrt(nb2)
-        if ref_norm[i] < 1e-3 and norm < 1e-3:
-            continue  # both flat
-        if dot / max(ref_norm[i] * norm, 1e-6) < threshold:
-            visible[i] = False
+    p = patches.reshape(len(patches), -1).astype(np.float64)
+    c = p - p.mean(axis=1, keepdims=True)
+    norm = np.sqrt((c * c).sum(axis=1))
+    rn = ref_norm[idx].astype(np.float64)
+    ncc = (ref[idx] * c).sum(axis=1) / np.maximum(rn * norm, 1e-6)
+    flat = (rn < 1e-3) & (norm < 1e-3)
+    visible[idx[~flat & (ncc < threshold)]] = False
 
 
-def warm_up() -> None:
-    """Compile (or load from the on-disk cache) every kernel for the types the pipeline uses."""
-    pts = np.array([[1.0, 1.0], [2.0, 2.0]], np.float32)
-    depth = np.ones((4, 4), np.float32)
-    view = depth.copy()
-    view.flags.writeable = False  # the node's 32FC1 depth is a read-only view of the message: its own type
-    K = np.eye(3)
-    for d in (depth, view):
-        sample_depth(d, pts.astype(np.float64), 0.0, 10.0, 1)
-        lift(d, K, pts, 0.0, 10.0, 1, np.zeros((0, 3)))
-        lift(d, K, pts.astype(np.float64), 0.0, 10.0, 1, np.zeros((0, 3)))
-    window(pts, 4, 2, 4, 4)
-    st = np.ones((2, 1), np.uint8)
-    new, vis = lk_verdict(pts, pts.reshape(-1, 1, 2), pts.reshape(-1, 1, 2), st, st, 0, 0, 4, 4, 1.0)
-    ref = np.zeros((2, 9), np.float32)
-    hide_drifted(vis, np.array([0, 1], np.int64), ref, np.zeros(2, np.float32), np.zeros((2, 3, 3), np.float32), 0.5)
+def use_compiled() -> bool:
+    """Switch this process to the numba loops (loaded from their on-disk cache, or compiled once); True if
+    they are in use. Without numba the numpy statements stay (the same results)."""
+    module = sys.modules[__name__]
+    if getattr(module, '_compiled', None) is not None:
+        return True
+    try:
+        from p2r_ros.core import kernels_compiled
+    except ImportError:
+        return False
+    kernels_compiled.warm_up()
+    for name in _NAMES:
+        setattr(module, name, getattr(kernels_compiled, name))
+    module._compiled = kernels_compiled
+    return True
+
+
+def compiled() -> bool:
+    """Whether :func:`use_compiled` switched this process to the numba loops."""
+    return _compiled is not None
+
+
+_compiled = None
