@@ -6,6 +6,7 @@
     p2r-bench gap      --data .cache/bench --tiers A D   # the gap to the oracle, stage by stage
     p2r-bench latency                                 # 640x480 RGB-D, node vs a bare rclpy subscriber
     p2r-bench node-path                               # the node's per-frame receive and worker cost, no DDS
+    p2r-bench big-frame                               # service round trips while 36 MB frames are refused
     p2r-bench view-start                              # episode start at 640x480 on another calibrated camera
     p2r-bench soak --minutes 30                       # the node in one episode at 30 Hz: memory, loss, return
     p2r-bench throughput --data .cache/bench/tierA    # rescoring fps vs the decode-only floor
@@ -141,6 +142,13 @@ def main(argv: list[str] | None = None) -> int:
     npth.add_argument('--json', default=None)
     npth.add_argument('--kernels', choices=('numpy', 'compiled'), default='numpy',
                       help="the per-frame kernels: the node's numpy statements (default) or offline scoring's numba loops")
+    bf = sub.add_parser('big-frame', help='service round trips while frames above max_image_pixels arrive')
+    bf.add_argument('--cache', default='.cache/bench/latency')
+    bf.add_argument('--width', type=int, default=4000)
+    bf.add_argument('--height', type=int, default=3000)
+    bf.add_argument('--frames', type=int, default=20)
+    bf.add_argument('--rate', type=float, default=2.0, help='frames per second')
+    bf.add_argument('--json', default=None)
     vs = sub.add_parser('view-start', help='episode start at 640x480: the demo\'s camera vs a calibrated other one')
     vs.add_argument('--cache', default='.cache/bench/latency')
     vs.add_argument('--repeats', type=int, default=5)
@@ -247,6 +255,14 @@ def main(argv: list[str] | None = None) -> int:
             points.update(json.loads(Path(path).read_text()))
         points = {k: points[k] for k in sorted(points)}
         print(f'report: {write_report(tiers, Path(args.out), args.command, points, sources)}')
+        return 0
+    if args.cmd == 'big-frame':
+        from p2r_ros.bench.bigframe import run as big_frame
+
+        res = big_frame(Path(args.cache), width=args.width, height=args.height, frames=args.frames, rate=args.rate)
+        print(json.dumps(res, indent=1))
+        if args.json:
+            Path(args.json).write_text(json.dumps(res, indent=1))
         return 0
     if args.cmd == 'node-path':
         from p2r_ros.bench.latency import node_path
