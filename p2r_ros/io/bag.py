@@ -563,11 +563,35 @@ def read_scalars(path: str | Path, topic: str) -> list[tuple[int, float]]:
     try:
         with AnyReader([Path(path)], default_typestore=typestore()) as reader:
             conns = [c for c in reader.connections if c.topic == topic]
+            if not conns:  # (rosbags reads every topic for an empty list)
+                return []
             return [(int(log_ns), float(reader.deserialize(raw, conn.msgtype).data))
                     for conn, log_ns, raw in reader.messages(connections=conns)]
     except Exception as err:
         msg = f'bag {path}: cannot read {topic} ({type(err).__name__}: {err})'
         raise BagError(msg) from err
+
+
+def read_arrays(path: str | Path, topic: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(log times ns (n,), values (n, d) float32)`` of a std_msgs Float32MultiArray topic of fixed length ``d``
+    (the sim recorder's ``/sim/action`` and ``/sim/observation``); empty arrays when the bag lacks the topic."""
+    from rosbags.highlevel import AnyReader
+
+    try:
+        with AnyReader([Path(path)], default_typestore=typestore()) as reader:
+            conns = [c for c in reader.connections if c.topic == topic]
+            rows = [(int(log_ns), np.asarray(reader.deserialize(raw, conn.msgtype).data, np.float32))
+                    for conn, log_ns, raw in reader.messages(connections=conns)] if conns else []
+    except Exception as err:
+        msg = f'bag {path}: cannot read {topic} ({type(err).__name__}: {err})'
+        raise BagError(msg) from err
+    if not rows:
+        return np.zeros(0, np.int64), np.zeros((0, 0), np.float32)
+    sizes = {len(v) for _, v in rows}
+    if len(sizes) != 1:
+        msg = f'bag {path}: {topic} has arrays of different lengths ({sorted(sizes)}); it is not one signal'
+        raise BagError(msg)
+    return np.array([t for t, _ in rows], np.int64), np.stack([v for _, v in rows])
 
 
 # -- writing -------------------------------------------------------------------------------------

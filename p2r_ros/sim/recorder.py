@@ -348,6 +348,8 @@ def record_episode(spec: EpisodeSpec | dict[str, Any]) -> dict[str, Any]:
         c_seg = writer.add_connection('/sim/segmentation', 'sensor_msgs/msg/Image', typestore=ts)
         c_poses = writer.add_connection('/sim/body_poses', 'geometry_msgs/msg/PoseArray', typestore=ts)
         c_tf = writer.add_connection('/tf_static', 'tf2_msgs/msg/TFMessage', typestore=ts)
+        c_act = writer.add_connection(ACTION_TOPIC, ARRAY_TYPE, typestore=ts)
+        c_obs = writer.add_connection(OBSERVATION_TOPIC, ARRAY_TYPE, typestore=ts)
         cam_pos, cam_rot = cam.pose_in_world(data)
         writer.write(c_tf, t0, ts.serialize_cdr(_tf_message(ts, t0, 'world', frame_id, cam_pos, cam_rot),
                                                 'tf2_msgs/msg/TFMessage'))
@@ -382,6 +384,9 @@ def record_episode(spec: EpisodeSpec | dict[str, Any]) -> dict[str, Any]:
                                                           'geometry_msgs/msg/PoseArray'))
             body_motion[:] = np.maximum(body_motion, _body_displacement(model, data, *body_start))
 
+        def write_array(conn: Any, stamp: int, values: Any, label: str) -> None:
+            writer.write(conn, stamp, ts.serialize_cdr(array_msg(ts, values, label), ARRAY_TYPE))
+
         write_frame(0)
         frames += 1
         held: np.ndarray | None = None
@@ -389,6 +394,10 @@ def record_episode(spec: EpisodeSpec | dict[str, Any]) -> dict[str, Any]:
             action = policy(obs, step - 1)
             if held is not None:
                 action = held  # the task is done: hold still so the scene stays at the goal
+            # What behaviour cloning learns from: the observation the action was chosen on, and the action
+            # applied, both stamped at the state they belong to (the step before the transition).
+            write_array(c_obs, t0 + (step - 1) * dt_ns, obs, 'observation')
+            write_array(c_act, t0 + (step - 1) * dt_ns, action, 'action')
             obs, reward, _, _, info = env.step(action)
             stamp = t0 + step * dt_ns
             rewards.append(float(reward))
@@ -403,6 +412,7 @@ def record_episode(spec: EpisodeSpec | dict[str, Any]) -> dict[str, Any]:
             if step % spec.stride == 0 or step == spec.max_steps:
                 write_frame(step)
                 frames += 1
+        write_array(c_obs, t0 + spec.max_steps * dt_ns, obs, 'observation')  # the last state, with no action
         if video is not None:
             video.close()
         summary = {
@@ -411,6 +421,7 @@ def record_episode(spec: EpisodeSpec | dict[str, Any]) -> dict[str, Any]:
             'depth_encoding': spec.depth_encoding, 'appearance': spec.appearance, 'role': spec.role,
             'success': bool(successes[-1]), 'ever_success': bool(any(successes)),
             'env_return': float(np.mean(rewards)), 'frames': frames, 'sim_version': SIM_VERSION,
+            'observation_dim': int(np.asarray(obs).size), 'action_dim': int(np.asarray(action).size),
             'hard': spec.mode in ('offset_target', 'stop_short', 'wrong_way'),
             'fovy': spec.fovy, 'aim_at_object': spec.aim_at_object, 'agent_mask': spec.agent_mask,
             'video': str(out.with_suffix('.mp4')) if spec.video else None,
@@ -424,6 +435,21 @@ def record_episode(spec: EpisodeSpec | dict[str, Any]) -> dict[str, Any]:
     env.close()
     summary['path'] = str(out)
     return summary
+
+
+#: Per sim step, what behaviour cloning needs (std_msgs/Float32MultiArray, one dimension): the action applied and
+#: the low-dimensional observation it was chosen on, stamped at the step's state; one more observation at the end.
+ACTION_TOPIC = '/sim/action'
+OBSERVATION_TOPIC = '/sim/observation'
+ARRAY_TYPE = 'std_msgs/msg/Float32MultiArray'
+
+
+def array_msg(ts: Any, values: Any, label: str) -> Any:
+    """A std_msgs/Float32MultiArray of the flat ``values``, its one dimension named ``label``."""
+    T = ts.types
+    data = np.asarray(values, dtype=np.float32).ravel()
+    dim = T['std_msgs/msg/MultiArrayDimension'](label=label, size=len(data), stride=len(data))
+    return T[ARRAY_TYPE](layout=T['std_msgs/msg/MultiArrayLayout'](dim=[dim], data_offset=0), data=data)
 
 
 def camera_info_msg(ts: Any, header: Any, K: np.ndarray, width: int, height: int) -> Any:
