@@ -153,6 +153,18 @@ def main(argv: list[str] | None = None) -> int:
     vs.add_argument('--cache', default='.cache/bench/latency')
     vs.add_argument('--repeats', type=int, default=5)
     vs.add_argument('--json', default=None)
+    fb = sub.add_parser('filter-bc', help='behaviour cloning on each method\'s top-k episodes (paper Fig. 9)')
+    fb.add_argument('--tasks', nargs='+', default=['drawer-open-v3'])
+    fb.add_argument('--data', default='.cache/bench/filterbc', help='where the datasets are recorded (kept)')
+    fb.add_argument('--episodes', type=int, default=100, help='episodes a task (about a third succeed)')
+    fb.add_argument('--k', type=int, nargs='+', default=[10, 20, 40])
+    fb.add_argument('--methods', nargs='+', default=None)
+    fb.add_argument('--eval-episodes', type=int, default=50, help='simulator episodes per policy, unseen seeds')
+    fb.add_argument('--bc-steps', type=int, default=2000, help='training batches per policy')
+    fb.add_argument('--workers', type=int, default=2)
+    fb.add_argument('--json', default=None)
+    fb.add_argument('--markdown', default=None)
+    fb.add_argument('--plot', default=None, help='a PNG of success rate against k')
     sk = sub.add_parser('soak', help='the node in one long episode of 640x480 RGB-D: memory, loss, latency, return')
     sk.add_argument('--cache', default='.cache/bench/latency')
     sk.add_argument('--minutes', type=float, default=30.0, help='how long the episode runs (default 30)')
@@ -255,6 +267,31 @@ def main(argv: list[str] | None = None) -> int:
             points.update(json.loads(Path(path).read_text()))
         points = {k: points[k] for k in sorted(points)}
         print(f'report: {write_report(tiers, Path(args.out), args.command, points, sources)}')
+        return 0
+    if args.cmd == 'filter-bc':
+        from p2r_ros.bench.filter_bc import DEFAULT_METHODS, Recipe, markdown, plot, run_task
+        from p2r_ros.bench.quality import METHODS
+
+        methods = tuple(args.methods or DEFAULT_METHODS)
+        unknown = [m for m in methods if m not in METHODS and m != 'random']
+        if unknown:
+            parser.error(f'unknown method(s) {", ".join(unknown)}; choose from {", ".join([*METHODS, "random"])}')
+        t0 = time.monotonic()
+        tasks = [run_task(t, Path(args.data), episodes=args.episodes, ks=args.k, methods=methods,
+                          eval_episodes=args.eval_episodes, workers=args.workers, recipe=Recipe(steps=args.bc_steps))
+                 for t in args.tasks]
+        res = {'tasks': tasks, 'seconds': time.monotonic() - t0}
+        text = markdown(res)
+        print(text)
+        per_task = res['seconds'] / len(tasks)
+        print(f'filter-bc: {len(tasks)} task(s) in {res["seconds"] / 60:.1f} min, {per_task / 60:.1f} min a task; '
+              f'the six dev tasks would take about {6 * per_task / 60:.0f} min')
+        if args.json:
+            Path(args.json).write_text(json.dumps(res, indent=1))
+        if args.markdown:
+            Path(args.markdown).write_text(text)
+        if args.plot:
+            print(f'plot: {plot(res, Path(args.plot))}')
         return 0
     if args.cmd == 'big-frame':
         from p2r_ros.bench.bigframe import run as big_frame

@@ -149,6 +149,30 @@ def _video_frames(task_dir: Path, demo: str) -> list:
     return list(iter_video(path))
 
 
+def method_curves(method: str, task_dir: Path, demo: Episode, rollouts: list[Episode], errors: list[str],
+                  common: dict[str, Any] | None = None) -> list[np.ndarray]:
+    """Each rollout's reward curve by ``method`` against ``demo`` (NaN for a rollout P2R could not score, with its
+    reason in ``errors``). Raises :class:`P2RError` where the method cannot run at all (e.g. the demo fails)."""
+    kind, overrides, _ = METHODS[method]
+    if kind in ('p2r', 'p2r_video'):
+        cfg = scorer_config({**(common or {}), **overrides})
+        prepared = prepare_demo(demo.frames if kind == 'p2r' else _video_frames(task_dir, demo.name), cfg)
+        scorer = EpisodeScorer(prepared, cfg)
+        curves = []
+        for ep in rollouts:
+            try:
+                curves.append(scorer.score(ep.frames).rewards)
+            except P2RError as err:
+                errors.append(f'{method} {demo.name} {ep.name}: {err}')
+                curves.append(np.full(len(ep.frames), np.nan))
+        return curves
+    if kind == 'pixel_mse':
+        return [_pixel_mse(demo, ep) for ep in rollouts]
+    if kind == 'oracle':
+        return [_oracle(demo, ep) for ep in rollouts]
+    return [ep.env_rewards for ep in rollouts]
+
+
 def evaluate_task(task_dir: str, methods: tuple[str, ...] = DEFAULT_METHODS,
                   max_demos: int = 3, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
     """Score every rollout of one task against each of its demos with each method.
@@ -168,25 +192,8 @@ def evaluate_task(task_dir: str, methods: tuple[str, ...] = DEFAULT_METHODS,
     errors: list[str] = []
     for d in demos:
         for m in methods:
-            kind, overrides, _ = METHODS[m]
-            curves: list[np.ndarray] = []
             try:
-                if kind in ('p2r', 'p2r_video'):
-                    cfg = scorer_config({**(common or {}), **overrides})
-                    demo = prepare_demo(d.frames if kind == 'p2r' else _video_frames(task_dir, d.name), cfg)
-                    scorer = EpisodeScorer(demo, cfg)
-                    for ep in rollouts:
-                        try:
-                            curves.append(scorer.score(ep.frames).rewards)
-                        except P2RError as err:
-                            errors.append(f'{m} {d.name} {ep.name}: {err}')
-                            curves.append(np.full(len(ep.frames), np.nan))
-                elif kind == 'pixel_mse':
-                    curves = [_pixel_mse(d, ep) for ep in rollouts]
-                elif kind == 'oracle':
-                    curves = [_oracle(d, ep) for ep in rollouts]
-                else:
-                    curves = [ep.env_rewards for ep in rollouts]
+                curves = method_curves(m, task_dir, d, rollouts, errors, common)
             except P2RError as err:
                 errors.append(f'{m} {d.name}: {err}')
                 continue

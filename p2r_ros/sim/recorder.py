@@ -82,13 +82,19 @@ def _make_env(task: str, seed: int) -> Any:
         del env.sawyer_observation_space  # cached property: recompute with the goal observable
     except AttributeError:
         pass
+    seed_env(env, seed)
+    return env
+
+
+def seed_env(env: Any, seed: int) -> None:
+    """Set an environment of :func:`_make_env` to the episode of ``seed`` (its object and goal positions), as a
+    new one of that seed would be (building one costs about 1.7 s, this nothing)."""
     rng = np.random.default_rng(seed)
     space = env._random_reset_space
     env._last_rand_vec = rng.uniform(space.low, space.high)
     env._freeze_rand_vec = True
     env._set_task_called = True
     env.seed(seed)
-    return env
 
 
 def _descendants(model: Any, roots: set[int]) -> set[int]:
