@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from p2r_ros.bench.latency import REMAPS, ensure_frames, node_command, stop_process
+from p2r_ros.bench.latency import REMAPS, ensure_frames, node_command, spin_until_stopped, stop_process
 
 SERVICES = {'node': '/p2r_reward/end_episode', 'bare_subscriber': '/p2r_bare/trigger',
             'bare_subscriber_raw': '/p2r_bare/trigger'}
@@ -35,7 +35,6 @@ SERVICES = {'node': '/p2r_reward/end_episode', 'bare_subscriber': '/p2r_bare/tri
 def bare_main(raw: bool) -> None:
     """A plain rclpy node: an Image subscription on ``color/image_raw`` and a Trigger service (``~/trigger``)."""
     import rclpy
-    from rclpy.executors import ExternalShutdownException
     from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import Image
     from std_srvs.srv import Trigger
@@ -53,13 +52,7 @@ def bare_main(raw: bool) -> None:
 
     node.create_subscription(Image, 'color/image_raw', on_image, qos_profile_sensor_data, raw=raw)
     node.create_service(Trigger, '~/trigger', answer)
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+    spin_until_stopped(node)
 
 
 def publisher_main(width: int, height: int, frames: int, rate: float, frame_id: str) -> None:

@@ -26,7 +26,6 @@ RATES = (30, 60, 90, 120, 160, 200)
 def echo_main() -> None:
     """The baseline: a bare rclpy subscriber to the same images, one Float32 out per colour+depth pair."""
     import rclpy
-    from rclpy.executors import ExternalShutdownException
     from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
     from sensor_msgs.msg import Image
     from std_msgs.msg import Float32
@@ -46,6 +45,14 @@ def echo_main() -> None:
 
     node.create_subscription(Image, 'color/image_raw', lambda m: colour_stamps.add(stamp(m)), qos_profile_sensor_data)
     node.create_subscription(Image, 'depth/image_raw', on_depth, qos_profile_sensor_data)
+    spin_until_stopped(node)
+
+
+def spin_until_stopped(node: Any) -> None:
+    """Spin a bench's child node until SIGINT (or a shutdown), then end it and rclpy."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
     try:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
