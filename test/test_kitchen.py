@@ -7,9 +7,10 @@ import pytest
 from p2r_ros.sim.kitchen import KITCHEN_TASKS, make_expert, make_kitchen_env, run_expert
 
 
-def test_the_microwave_expert_opens_the_door_on_fixed_seeds():
+@pytest.mark.parametrize('task', ['microwave', 'slide-cabinet'])
+def test_the_experts_complete_their_task_on_fixed_seeds(task):
     for seed in (0, 7):
-        done, steps = run_expert('microwave', seed)
+        done, steps = run_expert(task, seed)
         assert done and steps < 250, (seed, steps)
 
 
@@ -18,5 +19,5 @@ def test_unknown_tasks_and_tasks_without_an_expert_are_refused_by_name():
         make_kitchen_env('oven')
     assert set(KITCHEN_TASKS) >= {'microwave', 'kettle', 'slide-cabinet'}
     with pytest.raises(ValueError, match="no scripted expert for the kitchen task 'kettle' yet; there is one for: "
-                                         'microwave'):
+                                         'microwave, slide-cabinet'):
         make_expert('kettle', None)

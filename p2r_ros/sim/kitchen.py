@@ -6,9 +6,12 @@ of the position-controlled joints) and its orientation error to the start pose, 
 pseudo-inverse of the site Jacobian (MuJoCo's ``mj_jacSite``) to joint velocities, which are the environment's
 actions (normalized by its actuator range).
 
-What is here today: the environment by our task names (:data:`KITCHEN_TASKS`), the controller, and the
-microwave's expert (approach the handle along the door's normal, grasp it, pull it round the hinge, and take it
-again where it slips). The recorder's bag contract and the other tasks' experts are not wired yet.
+What is here today: the environment by our task names (:data:`KITCHEN_TASKS`), the controller, and one
+handle-pulling expert (:func:`handle_expert`: approach the handle along the front's normal, grasp it, move it
+along its joint, and take it again where it slips) for the microwave and the slide cabinet. The hinge cabinet's
+handle (at z 2.6 m, above the microwave) is out of this controller's reach from the approach it takes; the
+kettle, the light switch and the burner knobs need other motions. The recorder's bag contract is not wired
+for the kitchen yet.
 """
 
 from __future__ import annotations
@@ -86,20 +89,21 @@ class CartesianController:
         return np.clip(out, -1.0, 1.0)
 
 
-def microwave_expert(env: Any) -> Callable[[Any, int], np.ndarray]:
-    """A policy ``(obs, step) -> action`` that opens the microwave (call after ``env.reset``)."""
+def handle_expert(env: Any, site: str, pull: Callable[[Any, np.ndarray], np.ndarray],
+                  front: Callable[[Any], np.ndarray]) -> Callable[[Any, int], np.ndarray]:
+    """A policy ``(obs, step) -> action`` that takes the handle at ``site`` and moves it: approach along
+    ``front(data)`` (the unit vector from the handle toward where the gripper comes from), close the fingers on it,
+    then follow ``pull(data, handle)`` (where the handle should go next); where it slips, take it again."""
     ctl = CartesianController(env)
     data = ctl.data
-    hinge = data.body('microdoorroot').xpos.copy()
     state = {'phase': 'approach', 'since': 0}
 
     def policy(_obs: Any, step: int) -> np.ndarray:
-        handle = data.site('microhandle_site').xpos.copy()
-        normal = _rz(float(data.qpos[22])) @ np.array([0.0, -1.0, 0.0])  # the door's front, as it turns
+        handle = data.site(site).xpos.copy()
         ee, phase, since = ctl.position, state['phase'], state['since']
         nxt = phase
         if phase == 'approach':
-            target, grip = handle + 0.08 * normal, 1.0
+            target, grip = handle + 0.08 * front(data), 1.0
             if np.linalg.norm(ee - target) < 0.03 or step - since > 40:
                 nxt = 'insert'
         elif phase == 'insert':
@@ -110,8 +114,8 @@ def microwave_expert(env: Any) -> Callable[[Any, int], np.ndarray]:
             target, grip = handle, -1.0
             if step - since > 8:
                 nxt = 'pull'
-        else:  # pull: the handle a little further round the hinge; take it again where it slipped
-            target, grip = hinge + _rz(-0.12) @ (handle - hinge), -1.0
+        else:
+            target, grip = pull(data, handle), -1.0
             if np.linalg.norm(ee - handle) > 0.05:
                 nxt = 'approach'
         if nxt != phase:
@@ -121,7 +125,34 @@ def microwave_expert(env: Any) -> Callable[[Any, int], np.ndarray]:
     return policy
 
 
-EXPERTS: dict[str, Callable[[Any], Callable[[Any, int], np.ndarray]]] = {'microwave': microwave_expert}
+_TOWARD_ROBOT = np.array([0.0, -1.0, 0.0])  # the fronts face the robot (-y) when closed
+
+
+def _door(hinge_body: str, qpos: int, step: float) -> tuple[Callable, Callable]:
+    """``pull`` and ``front`` for a door on a vertical hinge: the handle ``step`` rad further round the hinge, and
+    the door's front as it turns."""
+    def pull(data: Any, handle: np.ndarray) -> np.ndarray:
+        hinge = data.body(hinge_body).xpos
+        return hinge + _rz(step) @ (handle - hinge)
+
+    def front(data: Any) -> np.ndarray:
+        return _rz(float(data.qpos[qpos])) @ _TOWARD_ROBOT
+
+    return pull, front
+
+
+def microwave_expert(env: Any) -> Callable[[Any, int], np.ndarray]:
+    """Open the microwave: its door turns about a vertical hinge (joint ``microwave``, to -0.75 rad)."""
+    return handle_expert(env, 'microhandle_site', *_door('microdoorroot', 22, -0.12))
+
+
+def slide_cabinet_expert(env: Any) -> Callable[[Any, int], np.ndarray]:
+    """Open the slide cabinet: its door slides along +x (joint ``slide_cabinet``, to 0.37 m)."""
+    return handle_expert(env, 'slide_site', lambda data, h: h + np.array([0.08, 0.0, 0.0]), lambda data: _TOWARD_ROBOT)
+
+
+EXPERTS: dict[str, Callable[[Any], Callable[[Any, int], np.ndarray]]] = {
+    'microwave': microwave_expert, 'slide-cabinet': slide_cabinet_expert}
 
 
 def make_expert(task: str, env: Any) -> Callable[[Any, int], np.ndarray]:
