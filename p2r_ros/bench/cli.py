@@ -165,6 +165,8 @@ def main(argv: list[str] | None = None) -> int:
     fb.add_argument('--json', default=None)
     fb.add_argument('--markdown', default=None)
     fb.add_argument('--plot', default=None, help='a PNG of success rate against k')
+    fb.add_argument('--from-json', nargs='+', default=None, metavar='JSON',
+                    help='run nothing: the tables, mean and plot of earlier runs\' --json files together')
     sk = sub.add_parser('soak', help='the node in one long episode of 640x480 RGB-D: memory, loss, latency, return')
     sk.add_argument('--cache', default='.cache/bench/latency')
     sk.add_argument('--minutes', type=float, default=30.0, help='how long the episode runs (default 30)')
@@ -277,10 +279,14 @@ def main(argv: list[str] | None = None) -> int:
         if unknown:
             parser.error(f'unknown method(s) {", ".join(unknown)}; choose from {", ".join([*METHODS, "random"])}')
         t0 = time.monotonic()
-        tasks = [run_task(t, Path(args.data), episodes=args.episodes, ks=args.k, methods=methods,
-                          eval_episodes=args.eval_episodes, workers=args.workers, recipe=Recipe(steps=args.bc_steps))
-                 for t in args.tasks]
-        res = {'tasks': tasks, 'seconds': time.monotonic() - t0}
+        if args.from_json:
+            tasks = [t for f in args.from_json for t in json.loads(Path(f).read_text())['tasks']]
+        else:
+            tasks = [run_task(t, Path(args.data), episodes=args.episodes, ks=args.k, methods=methods,
+                              eval_episodes=args.eval_episodes, workers=args.workers,
+                              recipe=Recipe(steps=args.bc_steps)) for t in args.tasks]
+        res = {'tasks': tasks, 'seconds': sum(t['seconds']['total'] for t in tasks) if args.from_json
+               else time.monotonic() - t0}
         text = markdown(res)
         print(text)
         per_task = res['seconds'] / len(tasks)
