@@ -100,15 +100,16 @@ def test_hide_drifted_is_normalized_cross_correlation():
 
 
 def _both(call):
-    """``call(module)`` with the numpy kernels and with the compiled ones."""
+    """``call(module)`` with the numpy kernels and with the compiled ones (the tests' session has switched the
+    module's names to the compiled ones: conftest)."""
     from p2r_ros.core import kernels_compiled
 
-    return call(kernels), call(kernels_compiled)
+    return call(kernels.numpy_kernels), call(kernels_compiled)
 
 
-def _hidden(module, idx, ref, ref_norm, patches):
+def _hidden(module, idx, ref, ref_norm, patches, threshold=0.5):
     visible = np.ones(len(ref), bool)
-    module.hide_drifted(visible, idx, ref, ref_norm, patches, 0.5)
+    module.hide_drifted(visible, idx, ref, ref_norm, patches, threshold)
     return visible
 
 
@@ -123,7 +124,7 @@ def test_numpy_and_compiled_kernels_agree_bit_for_bit(scene):
             for keep in (hold, np.zeros((0, 3))):
                 a, b = _both(lambda m: m.lift(d, K, p, 0.05, 10.0, 2, keep))
                 np.testing.assert_array_equal(a, b)
-    for p in (pts, pts[3:], np.full((2, 2), np.nan, np.float32), pts[3:4]):
+    for p in (pts, pts[3:], np.full((2, 2), np.nan, np.float32), pts[3:4], pts[:0]):
         a, b = _both(lambda m: m.window(p, 10, 4, 50, 40))
         assert a == b
     n = 200
@@ -145,6 +146,27 @@ def test_numpy_and_compiled_kernels_agree_bit_for_bit(scene):
     va, vc = _both(lambda m: _hidden(m, idx, ref, ref_norm, patches))
     np.testing.assert_array_equal(va, vc)
     assert 0 < va.sum() < n
+
+
+def test_the_drift_check_agrees_at_thresholds_equal_to_each_patchs_own_correlation():
+    """Both compute the correlation to the last bit (sums in order along each row, as the loop adds them): at a
+    threshold equal to a patch's correlation, or one ulp above it, the verdicts are the same."""
+    from p2r_ros.core import kernels_compiled
+
+    rng = np.random.default_rng(2)
+    n = 400
+    ref = rng.uniform(0, 255, (n, 81)).astype(np.float32)
+    ref = (ref - ref.mean(axis=1, keepdims=True)).astype(np.float32)
+    ref_norm = np.sqrt((ref.astype(np.float64) ** 2).sum(axis=1)).astype(np.float32)
+    patches = (ref.reshape(n, 9, 9) * 0.3 + rng.uniform(0, 255, (n, 9, 9))).astype(np.float32)
+    idx = np.arange(n)
+    p = patches.reshape(n, -1).astype(np.float64)
+    c = p - (np.cumsum(p, axis=1)[:, -1] / 81)[:, None]
+    ncc = np.cumsum(ref * c, axis=1)[:, -1] / np.maximum(ref_norm * np.sqrt(np.cumsum(c * c, axis=1)[:, -1]), 1e-6)
+    for thr in ncc:
+        for t in (float(thr), float(np.nextafter(thr, 2.0))):
+            np.testing.assert_array_equal(_hidden(kernels.numpy_kernels, idx, ref, ref_norm, patches, t),
+                                          _hidden(kernels_compiled, idx, ref, ref_norm, patches, t))
 
 
 def test_the_node_runs_without_numba():

@@ -18,10 +18,11 @@ from __future__ import annotations
 import functools
 import math
 import sys
+import types
 
 import numpy as np
 
-_NO_DEPTH = 1e30  # sorts after every valid depth; never read for a window with a valid value
+_NO_DEPTH = 1e30  # sorts after every valid depth (max_depth_m is at most 1000); never read for a window with a valid value
 _NAMES = ('sample_depth', 'lift', 'window', 'lk_verdict', 'hide_drifted')
 
 
@@ -72,6 +73,8 @@ def lift(depth: np.ndarray, K: np.ndarray, points: np.ndarray, min_depth: float,
 
 def window(points: np.ndarray, margin: int, scale: int, w: int, h: int) -> tuple[int, int, int, int]:
     """Bounding box of the finite points grown by ``margin``, its corner on a multiple of ``scale``."""
+    if len(points) == 0:
+        return 0, 0, w, h
     lo, hi = points.min(axis=0), points.max(axis=0)  # NaN or inf where any point is not finite
     if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
         points = points[np.isfinite(points).all(axis=1)]
@@ -104,13 +107,18 @@ def hide_drifted(visible: np.ndarray, idx: np.ndarray, ref: np.ndarray, ref_norm
     ``ref``: ``(n, k)`` mean-free reference patches and ``ref_norm`` their norms; ``patches``: ``(m, s, s)``
     for the points ``idx``. Two flat patches correlate 1.
     """
+    # Sums in order along each row (cumsum), as the loop adds them: numpy's pairwise .sum() rounds otherwise.
     p = patches.reshape(len(patches), -1).astype(np.float64)
-    c = p - p.mean(axis=1, keepdims=True)
-    norm = np.sqrt((c * c).sum(axis=1))
+    c = p - (np.cumsum(p, axis=1)[:, -1] / p.shape[1])[:, None]
+    norm = np.sqrt(np.cumsum(c * c, axis=1)[:, -1])
     rn = ref_norm[idx].astype(np.float64)
-    ncc = (ref[idx] * c).sum(axis=1) / np.maximum(rn * norm, 1e-6)
+    ncc = np.cumsum(ref[idx] * c, axis=1)[:, -1] / np.maximum(rn * norm, 1e-6)
     flat = (rn < 1e-3) & (norm < 1e-3)
     visible[idx[~flat & (ncc < threshold)]] = False
+
+
+#: The numpy statements, whichever this module's names point to (:func:`use_compiled` rebinds those).
+numpy_kernels = types.SimpleNamespace(**{name: globals()[name] for name in _NAMES})
 
 
 def use_compiled() -> bool:
