@@ -22,7 +22,7 @@ import types
 
 import numpy as np
 
-_NO_DEPTH = 1e30  # sorts after every valid depth (max_depth_m is at most 1000); never read for a window with a valid value
+_NO_DEPTH = 1e30  # sorts after every valid depth (max_depth_m <= 1000); never read for a window with one
 _NAMES = ('sample_depth', 'lift', 'window', 'lk_verdict', 'hide_drifted')
 
 
