@@ -186,12 +186,11 @@ def _load_demo(path: str) -> Any:
 
 def score_episode(job: RescoreJob) -> EpisodeResult:
     """Score one bag (in this process, a pool worker or a Ray task). Never raises for bad input."""
-    from p2r_ros.core import cvthreads, kernels
+    from p2r_ros.core import kernels
     from p2r_ros.core.episode import EpisodeScorer
     from p2r_ros.io.bag import BagFrameReader, source_hash, write_reward_bag
 
-    cvthreads.single_threaded()  # in whichever process runs it: this one, a pool worker, a Ray worker
-    kernels.use_compiled()  # (the same results as the numpy kernels; faster over many frames)
+    kernels.offline_process()  # in whichever process runs it: this one, a pool worker, a Ray worker
     t0 = time.monotonic()
     out = EpisodeResult(job.episode, job.path)
     try:

@@ -104,6 +104,15 @@ def _per_tier(args: argparse.Namespace, what: str, evaluate: Callable[[Path], di
     return 0
 
 
+def _print_results(res: dict[str, Any], json_path: str | None) -> int:
+    """Print a bench's results as JSON, and write them to ``json_path`` when given; the exit status (0)."""
+    text = json.dumps(res, indent=1)
+    print(text)
+    if json_path:
+        Path(json_path).write_text(text)
+    return 0
+
+
 @cli_errors('p2r-bench')
 def main(argv: list[str] | None = None) -> int:
     parser = ArgumentParser(prog='p2r-bench', description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -303,10 +312,7 @@ def main(argv: list[str] | None = None) -> int:
         from p2r_ros.bench.bigframe import run as big_frame
 
         res = big_frame(Path(args.cache), width=args.width, height=args.height, frames=args.frames, rate=args.rate)
-        print(json.dumps(res, indent=1))
-        if args.json:
-            Path(args.json).write_text(json.dumps(res, indent=1))
-        return 0
+        return _print_results(res, args.json)
     if args.cmd == 'node-path':
         from p2r_ros.bench.latency import node_path
         from p2r_ros.core import kernels
@@ -315,18 +321,12 @@ def main(argv: list[str] | None = None) -> int:
             kernels.use_compiled()
 
         res = node_path(Path(args.cache))
-        print(json.dumps(res, indent=1))
-        if args.json:
-            Path(args.json).write_text(json.dumps(res, indent=1))
-        return 0
+        return _print_results(res, args.json)
     if args.cmd == 'view-start':
         from p2r_ros.bench.latency import view_start
 
         res = view_start(Path(args.cache), args.repeats)
-        print(json.dumps(res, indent=1))
-        if args.json:
-            Path(args.json).write_text(json.dumps(res, indent=1))
-        return 0
+        return _print_results(res, args.json)
     if args.cmd == 'soak':
         from p2r_ros.bench.soak import SOAK_NODE_PARAMS, run as run_soak
 
@@ -342,20 +342,14 @@ def main(argv: list[str] | None = None) -> int:
 
         res = run(Path(args.cache), seconds=args.seconds, node_params=tuple(args.node_param),
                   compressed=args.compressed)
-        print(json.dumps(res, indent=1))
-        if args.json:
-            Path(args.json).write_text(json.dumps(res, indent=1))
-        return 0
+        return _print_results(res, args.json)
     from p2r_ros.bench.throughput import run as run_tp
 
     t0 = time.time()
     res = run_tp(Path(args.data), Path('.cache/bench'), max_bags=args.max_bags, repeats=args.repeats,
                  config=configs_from(args)[0])
     res['seconds'] = time.time() - t0
-    print(json.dumps(res, indent=1))
-    if args.json:
-        Path(args.json).write_text(json.dumps(res, indent=1))
-    return 0
+    return _print_results(res, args.json)
 
 
 if __name__ == '__main__':

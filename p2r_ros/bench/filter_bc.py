@@ -193,11 +193,10 @@ def run_task(task: str, data: Path, *, episodes: int = 100, ks: Sequence[int] = 
              methods: Sequence[str] = DEFAULT_METHODS, eval_episodes: int = 50, max_steps: int = 150,
              workers: int = 2, recipe: Recipe = Recipe(), log: Callable[[str], None] = print) -> dict[str, Any]:
     """The whole protocol on one task; what the dataset already holds is not recorded again."""
-    from p2r_ros.core import cvthreads, kernels
+    from p2r_ros.core import kernels
     from p2r_ros.rescore import worker_pool
 
-    cvthreads.single_threaded()
-    kernels.use_compiled()
+    kernels.offline_process()
     t0 = time.monotonic()
     task_dir = record(task, data, episodes, workers, log)
     t_record = time.monotonic() - t0

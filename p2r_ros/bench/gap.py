@@ -23,7 +23,7 @@ from typing import Any, Callable
 import numpy as np
 
 from p2r_ros.config import scorer_config
-from p2r_ros.core import cvthreads, kernels
+from p2r_ros.core import kernels
 from p2r_ros.core.demo import SeedSelection, check_frames, demo_from_selection, select_seeds
 from p2r_ros.core.episode import EpisodeScorer
 from p2r_ros.core.match import MatchResult
@@ -109,8 +109,7 @@ def evaluate_task(task_dir: str, variants: tuple[str, ...] = tuple(VARIANTS), ma
     from p2r_ros.bench.points import _load
     from p2r_ros.bench.quality import _mean_over_demos, _metrics, load_episode
 
-    cvthreads.single_threaded()
-    kernels.use_compiled()
+    kernels.offline_process()
     task_dir = Path(task_dir)
     config = scorer_config({'point_dims': '2d', **(overrides or {})})
     t0 = time.monotonic()

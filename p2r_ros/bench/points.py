@@ -30,7 +30,7 @@ import numpy as np
 
 from p2r_ros.bench.metrics import TAPVID_SIZE, tapvid_metrics
 from p2r_ros.config import scorer_config
-from p2r_ros.core import cvthreads, kernels
+from p2r_ros.core import kernels
 from p2r_ros.core.demo import check_frames, demo_from_selection, demo_uses_3d, select_seeds
 from p2r_ros.core.episode import EpisodeScorer
 from p2r_ros.core.track import make_tracker, track_sequence
@@ -176,8 +176,7 @@ def _rollout_means(rollouts: list[dict[str, Any]]) -> dict[str, Any]:
 def evaluate_task(task_dir: str, overrides: dict[str, Any] | None = None, max_demos: int = 3,
                   max_rollouts: int | None = None) -> dict[str, Any]:
     """:func:`evaluate_demo` for up to ``max_demos`` demos of one task folder, with its rollouts."""
-    cvthreads.single_threaded()
-    kernels.use_compiled()
+    kernels.offline_process()
     task_dir = Path(task_dir)
     config = scorer_config(overrides or {})
     t0 = time.monotonic()

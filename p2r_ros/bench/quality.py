@@ -20,7 +20,7 @@ import numpy as np
 
 from p2r_ros.bench.metrics import average_precision, resample, spearman, success_gap
 from p2r_ros.config import scorer_config
-from p2r_ros.core import cvthreads, kernels
+from p2r_ros.core import kernels
 from p2r_ros.core.align import fit_similarity3d
 from p2r_ros.core.demo import prepare_demo
 from p2r_ros.core.episode import EpisodeScorer
@@ -179,8 +179,7 @@ def evaluate_task(task_dir: str, methods: tuple[str, ...] = DEFAULT_METHODS,
 
     ``overrides``: scorer parameters applied to every P2R method under the method's own ones.
     """
-    cvthreads.single_threaded()  # as the node and the rescorer run
-    kernels.use_compiled()
+    kernels.offline_process()  # as the rescorer runs
     task_dir = Path(task_dir)
     common = overrides
     t0 = time.monotonic()

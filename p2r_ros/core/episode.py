@@ -18,7 +18,6 @@ from typing import Any, Iterable
 import numpy as np
 
 from p2r_ros.core.align import Alignment, fit_alignment, resolve_alignment
-from p2r_ros.core import kernels
 from p2r_ros.core.geometry import lift_points, project_points, valid_depth_fraction
 from p2r_ros.core.rigid import RigidFilter
 from p2r_ros.core.match import MatchResult, PointMatcher, make_matcher
@@ -75,8 +74,9 @@ class EpisodeScorer:
         self._reset()
 
     def warm_up(self, *, cross_view: bool = True) -> None:
-        """Do ahead of the first episode what its start would otherwise wait for: build ``cross_view_matcher`` (with ``cross_view``; :attr:`cross_view_note` says when it
-        cannot be), and let the matchers prepare the demo's first frame (its features, when they keep any)."""
+        """Do ahead of the first episode what its start would otherwise wait for: build ``cross_view_matcher`` (with
+        ``cross_view``; :attr:`cross_view_note` says when it cannot be), and let the matchers prepare the demo's first
+        frame (its features, when they keep any)."""
         cross = self.cross_view_matcher()[0] if cross_view else self.matcher
         for matcher in (self.matcher,) if cross is self.matcher else (self.matcher, cross):
             prepare = getattr(matcher, 'prepare_demo', None)

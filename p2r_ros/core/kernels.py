@@ -138,6 +138,15 @@ def use_compiled() -> bool:
     return True
 
 
+def offline_process() -> None:
+    """Set up a process that scores offline (a rescoring worker, a benchmark's): OpenCV on one thread, as the node
+    runs it, and the compiled loops (:func:`use_compiled`)."""
+    from p2r_ros.core import cvthreads
+
+    cvthreads.single_threaded()
+    use_compiled()
+
+
 def compiled() -> bool:
     """Whether :func:`use_compiled` switched this process to the numba loops."""
     return _compiled is not None

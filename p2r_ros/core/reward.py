@@ -226,7 +226,6 @@ def episode_return(rewards: np.ndarray) -> float:
     return float(np.nansum(r) / r.size)
 
 
-
 def spearman(a: np.ndarray, b: np.ndarray) -> float:
     """Spearman rank correlation (average ranks for ties) over the pairs where both are finite; NaN for fewer than 3
     such pairs or a constant."""
