@@ -67,6 +67,39 @@ def test_training_lowers_the_loss_and_its_weights_load_and_track(tmp_path):
     assert np.isfinite(tracks).all()
 
 
+def test_a_fine_tune_starts_from_its_weights_and_keeps_their_network(tmp_path):
+    torch = pytest.importorskip('torch')
+    from p2r_ros.backends.ptrack import build_net, save_weights
+    from p2r_ros.train.tracker import ClipSet, train
+
+    for s in range(2):
+        np.savez_compressed(tmp_path / f'clip{s}.npz', kind=np.array('test'), **occlusion_video(frames=12, seed=s))
+    clips = ClipSet(sorted(tmp_path.glob('*.npz')))
+    arch = {'widths': [8, 16, 16], 'dims': [8, 8, 8], 'hidden': 32}
+    torch.manual_seed(3)
+    base = build_net(arch)
+    save_weights(base, tmp_path / 'base.pt', arch=arch, max_side_px=256, info={'iters': 7})
+    # No step at all (lr 0): the fine-tune's network is the initial weights, not a fresh one.
+    net, report = train(clips, iters=2, batch=1, targets=3, points=4, lr=0.0, init=tmp_path / 'base.pt',
+                        query_template=1.0, log=lambda _: None)
+    for (k, a), b in zip(base.state_dict().items(), net.state_dict().values()):
+        assert torch.equal(a, b), k
+    assert report['settings']['arch'] == {**arch}
+    assert report['settings']['init_info'] == {'iters': 7} and report['settings']['query_template'] == 1.0
+
+
+def test_the_query_template_share_sets_the_second_template_to_the_query(tmp_path):
+    from p2r_ros.train.tracker import ClipSet
+
+    np.savez_compressed(tmp_path / 'clip.npz', kind=np.array('test'), **occlusion_video(frames=12, seed=0))
+    clips = ClipSet([tmp_path / 'clip.npz'])
+    rng = np.random.default_rng(0)
+    b = clips.sample(rng, 4, 3, 8, query_template=1.0)
+    assert (b['template_idx'] == 0).all()
+    b = clips.sample(rng, 4, 3, 8, query_template=0.0)
+    assert (b['template_idx'] > 0).any()  # the latest visible frame, most often a later one
+
+
 def test_weights_that_do_not_load_give_one_line(tmp_path):
     pytest.importorskip('torch')
     from p2r_ros.backends.ptrack import load_weights

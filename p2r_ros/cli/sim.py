@@ -114,10 +114,13 @@ def main(argv: list[str] | None = None) -> int:
                         'episodes of the training tasks, with true tracks and visibility (p2r-train tracker)')
     td.add_argument('--out', required=True)
     td.add_argument('--scenes', type=int, default=700, help='randomized-scene clips (default 700)')
-    td.add_argument('--episodes', type=int, default=70, help='Meta-World episodes, 3 clips each (default 70)')
+    td.add_argument('--episodes', type=int, default=70, help='Meta-World episodes (default 70)')
     td.add_argument('--tasks', nargs='+', default=list(TRACK_TASKS),
                     help='Meta-World training tasks (default: all of the allowed list)')
     td.add_argument('--frames', type=int, default=24, help='frames per clip (default 24)')
+    td.add_argument('--episode-frames', type=int, default=0,
+                    help='frames per Meta-World clip, if not --frames (an episode has about 76)')
+    td.add_argument('--clips-per-episode', type=int, default=3, help='clips cut from each Meta-World episode (default 3)')
     td.add_argument('--seed', type=int, default=0, help='another seed gives a disjoint set (validation: 1)')
     td.add_argument('--workers', type=int, default=2)
     tc = sub.add_parser('transcode', help='rewrite a recorded bag as a real camera driver records it: image_transport\'s '
@@ -142,7 +145,9 @@ def main(argv: list[str] | None = None) -> int:
         from p2r_ros.sim.trackdata import build_trackdata, plan_trackdata
 
         scenes, episodes = plan_trackdata(args.out, scenes=args.scenes, episodes=args.episodes, seed=args.seed,
-                                          frames=args.frames, tasks=tuple(args.tasks))
+                                          frames=args.frames, tasks=tuple(args.tasks),
+                                          episode_frames=args.episode_frames or None,
+                                          clips_per_episode=args.clips_per_episode)
         results = build_trackdata(scenes, episodes, workers=args.workers)
         errors = [r for r in results if 'error' in r]
         for r in errors[:10]:

@@ -66,15 +66,22 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument('--lr', type=float, default=2e-3, help='AdamW learning rate, cosine-decayed (default 2e-3)')
     t.add_argument('--seed', type=int, default=0)
     t.add_argument('--threads', type=int, default=0, help='torch CPU threads (default: torch\'s own choice)')
+    t.add_argument('--init', default='', help='weights to start from (a fine-tune, e.g. p2r_ros/weights/ptrack.pt)')
+    t.add_argument('--query-template', type=float, default=0.0,
+                   help='share of clips trained with the query frame\'s feature as the second template, as the '
+                        'tracker keeps it by default (default 0)')
     args = parser.parse_args(argv)
     if args.cmd == 'tracker':
         from p2r_ros.train.tracker import train_from_clips
 
         if args.iters < 1 or args.batch < 1 or args.targets < 1 or args.points < 1:
             raise InputError('--iters, --batch, --targets and --points must be at least 1')
+        if not 0.0 <= args.query_template <= 1.0:
+            raise InputError(f'--query-template is a share, from 0 to 1 (got {args.query_template})')
         report = train_from_clips(args.data, args.out, val=args.val, iters=args.iters, batch=args.batch,
                                   targets=args.targets, points=args.points, lr=args.lr, seed=args.seed,
-                                  threads=args.threads)
+                                  threads=args.threads, init=args.init or None,
+                                  query_template=args.query_template)
         print(f'p2r-train: wrote {args.out} ({report["iters"]} iterations in {report["seconds"]} s; loss '
               f'{report["loss"][0]} -> {report["loss"][-1]})')
         return 0

@@ -452,8 +452,12 @@ def make_episode_clips(spec: EpisodeClipSpec | dict[str, Any]) -> dict[str, Any]
 
 
 def plan_trackdata(out: str | Path, *, scenes: int, episodes: int, seed: int = 0, frames: int = 24,
-                   tasks: Sequence[str] = TRAIN_TASKS) -> tuple[list[SceneSpec], list[EpisodeClipSpec]]:
-    """The specs of a training (or validation, with another ``seed``) set, deterministic in its arguments."""
+                   tasks: Sequence[str] = TRAIN_TASKS, episode_frames: int | None = None,
+                   clips_per_episode: int = 3) -> tuple[list[SceneSpec], list[EpisodeClipSpec]]:
+    """The specs of a training (or validation, with another ``seed``) set, deterministic in its arguments.
+
+    ``episode_frames``: the Meta-World clips' length, if not ``frames`` (an episode has about 76 frames, so clips
+    that long teach the tracker the gaps between a query and a late frame that a whole episode has)."""
     check_train_tasks(tasks)
     out = Path(out)
     rng = np.random.default_rng(seed)
@@ -467,7 +471,8 @@ def plan_trackdata(out: str | Path, *, scenes: int, episodes: int, seed: int = 0
             task=task, out=str(out / f'mw_{seed}_{i:04d}_{task}'), seed=seed * 7919 + 31 * i + 5,
             mode=str(rng.choice(['expert', 'noisy', 'noisy'])),
             camera=str(rng.choice(['corner', 'corner2', 'corner3', 'corner4'])),
-            size=int(rng.choice([128, 256])), aim_at_object=bool(rng.uniform() < 0.5), frames=frames))
+            size=int(rng.choice([128, 256])), aim_at_object=bool(rng.uniform() < 0.5),
+            frames=int(episode_frames or frames), clips=int(clips_per_episode)))
     return scene_specs, ep_specs
 
 

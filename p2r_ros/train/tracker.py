@@ -52,13 +52,17 @@ class ClipSet:
     def __len__(self) -> int:
         return len(self.clips)
 
-    def sample(self, rng: np.random.Generator, batch: int, targets: int, points: int) -> dict[str, np.ndarray]:
-        """A batch: ``images (B, K+1, 3, C, C)``, and per target ``(B, K, P, ...)`` truths, centres and templates."""
+    def sample(self, rng: np.random.Generator, batch: int, targets: int, points: int,
+               query_template: float = 0.0) -> dict[str, np.ndarray]:
+        """A batch: ``images (B, K+1, 3, C, C)``, and per target ``(B, K, P, ...)`` truths, centres and templates.
+
+        ``query_template``: the share of clips whose second template is the query frame's (as the tracker keeps it
+        by default), not the latest visible one's."""
         imgs, q0s, gts, viss, centres, tmpl_pos, tmpl_idx, extras = [], [], [], [], [], [], [], []
         tries = 0
         while len(imgs) < batch:
             clip = self.clips[int(rng.integers(len(self.clips)))]
-            out = self._one(clip, rng, targets, points)
+            out = self._one(clip, rng, targets, points, from_query=bool(rng.uniform() < query_template))
             if out is None:
                 tries += 1
                 if tries > 100 * batch:
@@ -73,7 +77,8 @@ class ClipSet:
                 'extra': np.stack(extras)}
 
     @staticmethod
-    def _one(clip: dict[str, np.ndarray], rng: np.random.Generator, K: int, P: int) -> tuple | None:
+    def _one(clip: dict[str, np.ndarray], rng: np.random.Generator, K: int, P: int,
+             from_query: bool = False) -> tuple | None:
         rgb, tracks, vis = clip['rgb'], clip['tracks'].astype(np.float32), clip['visible'].astype(bool)
         T, H, W = rgb.shape[:3]
         if T < K + 1:
@@ -124,7 +129,7 @@ class ClipSet:
             # ... and among the encoded frames before this one, the latest where it was visible (the template).
             cand = np.array(enc[:k + 1])
             seen_enc = vi[cand]  # (k+1, P)
-            j = (len(cand) - 1 - np.argmax(seen_enc[::-1], axis=0)).astype(int)
+            j = np.zeros(P, int) if from_query else (len(cand) - 1 - np.argmax(seen_enc[::-1], axis=0)).astype(int)
             tidx[k] = j
             tpos[k] = tr[cand[j], np.arange(P)] + rng.normal(0, 0.3, (P, 2))
             c = base + rng.normal(0, 0.7, (P, 2))
@@ -144,10 +149,13 @@ class ClipSet:
 def train(clips: ClipSet, *, iters: int, batch: int = 8, targets: int = 5, points: int = 64, lr: float = 2e-3,
           seed: int = 0, threads: int = 0, arch: dict[str, Any] | None = None,
           log: Callable[[str], None] = print, checkpoint: str | Path | None = None,
-          checkpoint_every: int = 250) -> tuple[Any, dict[str, Any]]:
+          checkpoint_every: int = 250, init: str | Path | None = None,
+          query_template: float = 0.0) -> tuple[Any, dict[str, Any]]:
     """Train a network on ``clips``; returns it and the training report (losses every 10 iterations).
 
-    ``checkpoint``: a weights file rewritten every ``checkpoint_every`` iterations (to try a run before it ends)."""
+    ``checkpoint``: a weights file rewritten every ``checkpoint_every`` iterations (to try a run before it ends).
+    ``init``: weights to start from (a fine-tune; their architecture is kept). ``query_template``: see
+    :meth:`ClipSet.sample`."""
     torch = _torch()
     F = torch.nn.functional
     arch = {**DEFAULT_ARCH, **(arch or {})}
@@ -156,7 +164,16 @@ def train(clips: ClipSet, *, iters: int, batch: int = 8, targets: int = 5, point
         torch.set_num_threads(threads)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    net = build_net(arch)
+    init_info: dict[str, Any] = {}
+    if init:
+        from p2r_ros.backends.ptrack import load_weights
+
+        net, header = load_weights(init)
+        net.train()
+        arch = {**DEFAULT_ARCH, **(header.get('arch') or {})}
+        init_info = {'init': str(init), 'init_info': header.get('info') or {}}
+    else:
+        net = build_net(arch)
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     warm = max(1, min(100, iters // 10))
     sched = torch.optim.lr_scheduler.LambdaLR(  # a linear warm-up, then a cosine decay to 2% of lr
@@ -167,7 +184,7 @@ def train(clips: ClipSet, *, iters: int, batch: int = 8, targets: int = 5, point
     acc_loss, acc_err, acc_vis, acc_n = 0.0, 0.0, 0.0, 0
     try:
         for it in range(iters):
-            b = clips.sample(rng, batch, targets, points)
+            b = clips.sample(rng, batch, targets, points, query_template=query_template)
             B, E = b['images'].shape[:2]
             K = E - 1
             imgs = torch.from_numpy(b['images']).reshape(B * E, *b['images'].shape[2:])
@@ -223,7 +240,8 @@ def train(clips: ClipSet, *, iters: int, batch: int = 8, targets: int = 5, point
             torch.set_num_threads(prev_threads)
     report.update({'iters': iters, 'seconds': round(time.time() - t0, 1),
                    'settings': {'iters': iters, 'batch': batch, 'targets': targets, 'points': points, 'lr': lr,
-                                'seed': seed, 'threads': threads or prev_threads, 'arch': arch}})
+                                'seed': seed, 'threads': threads or prev_threads, 'arch': arch,
+                                'query_template': query_template, **init_info}})
     return net.eval(), report
 
 
@@ -265,7 +283,8 @@ def train_from_clips(data: Sequence[str | Path], out: str | Path, *, val: Sequen
     report['tasks'] = sorted({p.stem.split('_')[3] for p in paths if p.stem.startswith('mw_') and p.stem.count('_') >= 4})
     header = {'arch': report['settings']['arch'], 'max_side_px': 256}
     save_weights(net, out, arch=header['arch'], max_side_px=header['max_side_px'],
-                 info={k: report[k] for k in ('iters', 'seconds', 'clips', 'clip_kinds')})
+                 info={**{k: report[k] for k in ('iters', 'seconds', 'clips', 'clip_kinds')},
+                       **({'fine_tuned_from': report['settings']['init_info']} if 'init' in report['settings'] else {})})
     val_paths = [p for d in val for p in index_clips(d)]
     if val_paths:
         t = time.time()
