@@ -1,7 +1,8 @@
-"""``p2r-sim``: record Meta-World episodes as rosbag2 MCAP bags.
+"""``p2r-sim``: record Meta-World (or Franka Kitchen: ``--env kitchen``) episodes as rosbag2 MCAP bags.
 
     p2r-sim record --task drawer-open-v3 --mode expert --out ep_bag
     p2r-sim dataset --tasks drawer-open-v3 door-open-v3 --episodes 50 --out .cache/dataset
+    p2r-sim dataset --env kitchen --tasks microwave kettle --episodes 30 --demos 3 --out .cache/kitchen
     p2r-sim multiview --episodes 3 --out .cache/train/mv   # several cameras at once: p2r-train descriptors
     p2r-sim trackdata --out .cache/train/tracks           # clips with true tracks: p2r-train tracker
     p2r-sim transcode bags/drawer-open-v3/rollout_000 rs_bag --layout realsense --lens plumb_bob:-0.15,0.05,0,0,0
@@ -19,13 +20,23 @@ from p2r_ros.sim.dataset import DEFAULT_TASKS
 from p2r_ros.sim.policies import MODES, SCHEDULES
 
 
+#: Per simulator: the defaults of --camera, --max-steps and --stride.
+ENV_DEFAULTS = {'metaworld': {'camera': 'corner3', 'max_steps': 150, 'stride': 2},
+                'kitchen': {'camera': 'front', 'max_steps': 280, 'stride': 3}}
+
+
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument('--camera', default='corner3', help='MuJoCo camera name (default corner3)')
+    p.add_argument('--env', default='metaworld', choices=sorted(ENV_DEFAULTS),
+                   help='simulator: metaworld (Meta-World 3, default) or kitchen (Franka Kitchen)')
+    p.add_argument('--camera', default=None,
+                   help='camera: a MuJoCo camera of Meta-World (default corner3), or front, left or right in the '
+                        'kitchen (default front)')
     p.add_argument('--size', type=int, default=128, help='image width and height, px (default 128)')
     p.add_argument('--width', type=int, default=None, help='image width, px (overrides --size)')
     p.add_argument('--height', type=int, default=None, help='image height, px (overrides --size)')
-    p.add_argument('--stride', type=int, default=2, help='record every STRIDE-th sim step (default 2)')
-    p.add_argument('--max-steps', type=int, default=150, help='sim steps per episode (default 150)')
+    p.add_argument('--stride', type=int, default=None, help='record every STRIDE-th sim step (default 2; kitchen 3)')
+    p.add_argument('--max-steps', type=int, default=None,
+                   help='sim steps per episode (default 150; kitchen 280, its own episode length)')
     p.add_argument('--fovy', type=float, default=None, help='vertical field of view override, degrees')
     p.add_argument('--aim-at-object', action='store_true',
                    help='turn the camera, from where it stands, to look at the task object')
@@ -33,7 +44,21 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help='16UC1 millimetres (default, smaller) or 32FC1 metres')
 
 
-def _check_tasks(tasks: list[str]) -> None:
+def _env_defaults(args: argparse.Namespace) -> None:
+    """Fill --camera, --max-steps and --stride from the simulator's defaults where not given."""
+    for key, value in ENV_DEFAULTS[args.env].items():
+        if getattr(args, key) is None:
+            setattr(args, key, value)
+
+
+def _check_tasks(tasks: list[str], env: str = 'metaworld') -> None:
+    if env == 'kitchen':
+        from p2r_ros.sim.kitchen import EXPERTS
+
+        unknown = [t for t in tasks if t not in EXPERTS]
+        if unknown:
+            raise P2RError(f'no kitchen expert for {", ".join(unknown)}; the kitchen tasks are {", ".join(EXPERTS)}')
+        return
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
     unknown = [t for t in tasks if t not in ALL_V3_ENVIRONMENTS]
@@ -80,7 +105,8 @@ def main(argv: list[str] | None = None) -> int:
     rec.add_argument('--out', required=True, help='bag directory to create')
     _common(rec)
     ds = sub.add_parser('dataset', help='record demos and mixed-quality rollouts for tasks')
-    ds.add_argument('--tasks', nargs='+', default=list(DEFAULT_TASKS))
+    ds.add_argument('--tasks', nargs='+', default=None,
+                    help='tasks (default: the benchmark\'s six; with --env kitchen, every kitchen task with an expert)')
     ds.add_argument('--episodes', type=int, default=50, help='rollouts per task')
     ds.add_argument('--demos', type=int, default=1, help='expert demos per task (distinct seeds)')
     ds.add_argument('--out', required=True)
@@ -175,7 +201,12 @@ def main(argv: list[str] | None = None) -> int:
               f'already there, {len(errors)} failed')
         return 1 if errors else 0
 
-    _check_tasks([args.task] if args.cmd == 'record' else args.tasks)
+    _env_defaults(args)
+    if args.cmd == 'dataset' and args.tasks is None:
+        from p2r_ros.sim.kitchen import EXPERTS
+
+        args.tasks = list(EXPERTS) if args.env == 'kitchen' else list(DEFAULT_TASKS)
+    _check_tasks([args.task] if args.cmd == 'record' else args.tasks, args.env)
     if args.cmd == 'record':
         try:
             params = json.loads(args.params)
@@ -184,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
         summary = record_episode(EpisodeSpec(
             task=args.task, out=args.out, seed=args.seed, mode=args.mode, params=params, camera=args.camera,
             width=args.width or args.size, height=args.height or args.size, stride=args.stride, max_steps=args.max_steps,
-            depth_encoding=args.depth_encoding, fovy=args.fovy, aim_at_object=args.aim_at_object))
+            depth_encoding=args.depth_encoding, fovy=args.fovy, aim_at_object=args.aim_at_object, env=args.env))
         print(json.dumps(summary))
         return 0
     from p2r_ros.sim.dataset import build_dataset, plan_dataset
@@ -193,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
                          camera=args.camera, rollout_camera=args.rollout_camera, size=args.size,
                          stride=args.stride, max_steps=args.max_steps, depth_encoding=args.depth_encoding,
                          schedule=args.schedule, appearance_gap=args.appearance_gap, fovy=args.fovy,
-                         aim_at_object=args.aim_at_object)
+                         aim_at_object=args.aim_at_object, env=args.env)
     results = build_dataset(specs, args.out, workers=args.workers)
     errors = [r for r in results if 'error' in r]
     for r in errors:

@@ -32,7 +32,8 @@ def plan_dataset(tasks: Sequence[str], episodes: int, out: str | Path, *, demos:
                  camera: str = 'corner3', rollout_camera: str | None = None, size: int = 128, stride: int = 2,
                  max_steps: int = 150, depth_encoding: str = '16UC1', schedule: str = 'mixed',
                  appearance_gap: bool = False, fovy: float | None = None,
-                 aim_at_object: bool = False, embodiment_gap: bool = False) -> list[EpisodeSpec]:
+                 aim_at_object: bool = False, embodiment_gap: bool = False,
+                 env: str = 'metaworld') -> list[EpisodeSpec]:
     """The specs of a dataset, deterministic in its arguments.
 
     ``embodiment_gap`` (tier E): the demos' agent is recoloured (:data:`DEMO_AGENT_COLOURS`, untextured), they
@@ -42,7 +43,7 @@ def plan_dataset(tasks: Sequence[str], episodes: int, out: str | Path, *, demos:
     specs = []
     for ti, task in enumerate(tasks):
         common = dict(task=task, width=size, height=size, stride=stride, max_steps=max_steps,
-                      depth_encoding=depth_encoding, fovy=fovy, aim_at_object=aim_at_object)
+                      depth_encoding=depth_encoding, fovy=fovy, aim_at_object=aim_at_object, env=env)
         for d in range(demos):
             gap = dict(appearance={'agent_rgb': DEMO_AGENT_COLOURS[d % len(DEMO_AGENT_COLOURS)]}, agent_mask=False,
                        video=True) if embodiment_gap else {}

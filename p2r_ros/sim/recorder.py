@@ -71,6 +71,8 @@ class EpisodeSpec:
     #: the colour frames as ``<out>.mp4`` too (a phone video of the same demo: RGB only).
     agent_mask: bool = True
     video: bool = False
+    #: The simulator: ``metaworld`` (Meta-World 3) or ``kitchen`` (Franka Kitchen, :mod:`p2r_ros.sim.kitchen`).
+    env: str = 'metaworld'
 
 
 def _make_env(task: str, seed: int) -> Any:
@@ -95,6 +97,68 @@ def seed_env(env: Any, seed: int) -> None:
     env._freeze_rand_vec = True
     env._set_task_called = True
     env.seed(seed)
+
+
+class MetaWorldEpisode:
+    """What the recorder needs of a Meta-World episode (the interface :class:`p2r_ros.sim.kitchen.KitchenEpisode`
+    has too): the model and data, the step length, the agent's and the task's bodies, the camera, the policy of a
+    mode, a step, and the action that holds still."""
+
+    def __init__(self, spec: EpisodeSpec) -> None:
+        self.spec = spec
+        self.env = _make_env(spec.task, spec.seed)
+        self.obs, _ = self.env.reset()
+        self.model, self.data, self.dt = self.env.model, self.env.data, float(self.env.dt)
+        self.agent = agent_bodies(self.model)
+        self.objects = object_bodies(self.model, self.agent)
+
+    def camera(self) -> str:
+        """The model camera to film with, aimed at the task object or with its field of view set if the spec says."""
+        spec, model = self.spec, self.model
+        if spec.aim_at_object or spec.fovy is not None:
+            cam_id = model.camera(spec.camera).id
+            if model.cam_bodyid[cam_id] != 0:
+                raise ValueError(f'camera {spec.camera} moves with a body; aim_at_object and fovy need a fixed camera')
+            if spec.aim_at_object:
+                aim_camera(model, cam_id, np.asarray(self.env.obj_init_pos, np.float64), spec.fovy)
+            else:
+                model.cam_fovy[cam_id] = float(spec.fovy)
+            import mujoco
+
+            mujoco.mj_forward(model, self.data)
+        return spec.camera
+
+    def policy(self, mode: str, params: dict[str, Any], rng: np.random.Generator) -> Any:
+        from p2r_ros.sim.policies import make_policy
+
+        return make_policy(self.spec.task, mode, params, rng, self.env)
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool]:
+        """``(observation, reward, success)`` after ``action``."""
+        self.obs, reward, _, _, info = self.env.step(action)
+        return self.obs, float(reward), bool(info['success'])
+
+    @staticmethod
+    def hold(action: np.ndarray) -> np.ndarray:
+        """The action that holds the arm still (asked each step once the task is done), the gripper as ``action``,
+        the last one before, had it."""
+        out = np.zeros(4, np.float32)
+        out[3] = action[3]
+        return out
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def open_episode(spec: EpisodeSpec) -> Any:
+    """The episode of ``spec`` in its simulator (:class:`MetaWorldEpisode`, or the kitchen's), reset to its seed."""
+    if spec.env == 'metaworld':
+        return MetaWorldEpisode(spec)
+    if spec.env == 'kitchen':
+        from p2r_ros.sim.kitchen import KitchenEpisode
+
+        return KitchenEpisode(spec)
+    raise ValueError(f'unknown simulator {spec.env!r}; choose metaworld or kitchen')
 
 
 def _descendants(model: Any, roots: set[int]) -> set[int]:
@@ -219,9 +283,11 @@ class _VideoOut:
 class Camera:
     """Renders RGB, metric depth and the agent mask of one MuJoCo camera, upright."""
 
-    def __init__(self, model: Any, name: str, width: int, height: int, *, renderer: Any = None) -> None:
+    def __init__(self, model: Any, name: str, width: int, height: int, *, renderer: Any = None,
+                 agent: set[int] | None = None) -> None:
         """``renderer``: a ``mujoco.Renderer`` of this size to share (several cameras of one scene, one renderer
-        per process under OSMesa); by default the camera makes its own, closed with it."""
+        per process under OSMesa); by default the camera makes its own, closed with it. ``agent``: the robot's
+        bodies (by default the Sawyer's, :func:`agent_bodies`)."""
         import mujoco
 
         self.mujoco = mujoco
@@ -239,7 +305,7 @@ class Camera:
         fovy = np.deg2rad(float(model.cam_fovy[self.cam_id]))
         f = 0.5 * height / np.tan(fovy / 2)
         self.K = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]], np.float64)
-        agent = agent_bodies(model)
+        agent = agent_bodies(model) if agent is None else agent
         self.agent_geoms = np.array([int(model.geom_bodyid[g]) in agent for g in range(model.ngeom)], bool)
         self.flip = False
 
@@ -304,36 +370,24 @@ def record_episode(spec: EpisodeSpec | dict[str, Any]) -> dict[str, Any]:
         spec = EpisodeSpec(**spec)
     configure_gl()
     from p2r_ros.io.bag import make_header, make_image_msg, open_writer, typestore
-    from p2r_ros.sim.policies import make_policy
 
-    env = _make_env(spec.task, spec.seed)
-    obs, _ = env.reset()
     params = dict(spec.params)
     if spec.mode == 'stop_short':
         params['k'] = max(1, _expert_success_step(spec) - int(params.get('margin', 4)))
+    ep = open_episode(spec)
+    obs = ep.obs
     rng = np.random.default_rng(spec.seed + 7919)
-    policy = make_policy(spec.task, spec.mode, params, rng, env)
-    model, data = env.model, env.data
-    agent = agent_bodies(model)
-    objects = object_bodies(model, agent)
+    policy = ep.policy(spec.mode, params, rng)
+    model, data = ep.model, ep.data
+    agent, objects = ep.agent, ep.objects
     _apply_appearance(model, spec.appearance, objects, agent)
     geoms, local = _object_local_points(model, objects)
-    if spec.aim_at_object or spec.fovy is not None:
-        cam_id = model.camera(spec.camera).id
-        if model.cam_bodyid[cam_id] != 0:
-            raise ValueError(f'camera {spec.camera} moves with a body; aim_at_object and fovy need a fixed camera')
-        if spec.aim_at_object:
-            aim_camera(model, cam_id, np.asarray(env.obj_init_pos, np.float64), spec.fovy)
-        else:
-            model.cam_fovy[cam_id] = float(spec.fovy)
-        import mujoco
-
-        mujoco.mj_forward(model, data)
-    cam = Camera(model, spec.camera, spec.width, spec.height)
+    camera = ep.camera()
+    cam = Camera(model, camera, spec.width, spec.height, agent=agent)
     cam.update_flip(data)
     ts = typestore()
     T = ts.types
-    dt_ns = int(round(env.dt * 1e9))
+    dt_ns = int(round(ep.dt * 1e9))
     t0 = 1_000_000_000
     frame_id = f'{spec.camera}_optical_frame'
     out = Path(spec.out)
@@ -399,21 +453,20 @@ def record_episode(spec: EpisodeSpec | dict[str, Any]) -> dict[str, Any]:
         for step in range(1, spec.max_steps + 1):
             action = policy(obs, step - 1)
             if held is not None:
-                action = held  # the task is done: hold still so the scene stays at the goal
+                action = ep.hold(held)  # the task is done: hold still so the scene stays at the goal
             # What behaviour cloning learns from: the observation the action was chosen on, and the action
             # applied, both stamped at the state they belong to (the step before the transition).
             write_array(c_obs, t0 + (step - 1) * dt_ns, obs, 'observation')
             write_array(c_act, t0 + (step - 1) * dt_ns, action, 'action')
-            obs, reward, _, _, info = env.step(action)
+            obs, reward, success = ep.step(action)
             stamp = t0 + step * dt_ns
-            rewards.append(float(reward))
-            successes.append(bool(info['success']))
-            if info['success'] and held is None:
-                held = np.zeros(4, np.float32)
-                held[3] = action[3]
+            rewards.append(reward)
+            successes.append(success)
+            if success and held is None:
+                held = action
             writer.write(c_rew, stamp, ts.serialize_cdr(T['std_msgs/msg/Float32'](data=float(reward)),
                                                         'std_msgs/msg/Float32'))
-            writer.write(c_succ, stamp, ts.serialize_cdr(T['std_msgs/msg/Bool'](data=bool(info['success'])),
+            writer.write(c_succ, stamp, ts.serialize_cdr(T['std_msgs/msg/Bool'](data=success),
                                                          'std_msgs/msg/Bool'))
             if step % spec.stride == 0 or step == spec.max_steps:
                 write_frame(step)
@@ -422,7 +475,7 @@ def record_episode(spec: EpisodeSpec | dict[str, Any]) -> dict[str, Any]:
         if video is not None:
             video.close()
         summary = {
-            'task': spec.task, 'mode': spec.mode, 'params': params, 'seed': spec.seed, 'camera': spec.camera,
+            'env': spec.env, 'task': spec.task, 'mode': spec.mode, 'params': params, 'seed': spec.seed, 'camera': spec.camera,
             'width': spec.width, 'height': spec.height, 'stride': spec.stride, 'max_steps': spec.max_steps,
             'depth_encoding': spec.depth_encoding, 'appearance': spec.appearance, 'role': spec.role,
             'success': bool(successes[-1]), 'ever_success': bool(any(successes)),
@@ -438,7 +491,7 @@ def record_episode(spec: EpisodeSpec | dict[str, Any]) -> dict[str, Any]:
         }
         writer.set_custom_data('p2r_sim', json.dumps(summary))
     cam.close()
-    env.close()
+    ep.close()
     summary['path'] = str(out)
     return summary
 
@@ -515,16 +568,14 @@ def _body_displacement(model: Any, data: Any, pos0: np.ndarray, rot0: np.ndarray
 
 def _expert_success_step(spec: EpisodeSpec) -> int:
     """First step at which the plain expert succeeds on this spec's scene (no rendering)."""
-    from p2r_ros.sim.policies import expert_for
-
-    env = _make_env(spec.task, spec.seed)
-    obs, _ = env.reset()
-    expert = expert_for(spec.task)
+    ep = open_episode(spec)
     try:
+        expert = ep.policy('expert', {}, np.random.default_rng(0))
+        obs = ep.obs
         for step in range(1, spec.max_steps + 1):
-            obs, _, _, _, info = env.step(expert.get_action(obs))
-            if info['success']:
+            obs, _, success = ep.step(expert(obs, step - 1))
+            if success:
                 return step
         return spec.max_steps
     finally:
-        env.close()
+        ep.close()
