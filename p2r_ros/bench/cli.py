@@ -34,8 +34,13 @@ TIER_OPTIONS = {
     'C': {'appearance_gap': True},                 # the objects' appearance changed
     'D': {'aim_at_object': True, 'size': 256},     # corner3 aimed at the task object, 256 px (a workcell's view)
     'E': {'embodiment_gap': True},                 # demos by a recoloured agent, no mask, also as mp4; A's rollouts
+    # Franka Kitchen, its front camera aimed at the task's object, 128 px, its own 280-step episodes filmed every
+    # third step; measured, never tuned on.
+    'K': {'env': 'kitchen', 'camera': 'front', 'aim_at_object': True, 'max_steps': 280, 'stride': 3},
 }
 TIERS = tuple(TIER_OPTIONS)
+#: The kitchen tasks of tier K (every one with a scripted expert; the hinge cabinet has none).
+KITCHEN_TIER_TASKS = ('microwave', 'slide-cabinet', 'light-switch', 'bottom-burner', 'top-burner', 'kettle')
 
 
 def _generate(data: Path, tier: str, episodes: int, demos: int) -> None:
@@ -48,7 +53,8 @@ def _generate(data: Path, tier: str, episodes: int, demos: int) -> None:
             _generate(data, 'A', episodes, demos)
         _link_rollouts(data / 'tierA', out)
         episodes = 0
-    specs = plan_dataset(DEFAULT_TASKS, episodes, out, demos=demos, stride=2, **TIER_OPTIONS[tier])
+    tasks = KITCHEN_TIER_TASKS if TIER_OPTIONS[tier].get('env') == 'kitchen' else DEFAULT_TASKS
+    specs = plan_dataset(tasks, episodes, out, demos=demos, **{'stride': 2, **TIER_OPTIONS[tier]})
     errors = [r for r in build_dataset(specs, out, workers=2) if 'error' in r]
     if errors:
         first = errors[0]

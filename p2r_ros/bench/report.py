@@ -16,7 +16,11 @@ PAPER_TABLE1 = {  # Average precision, Meta-World with a robot demo (paper Table
 }
 TIER_NAMES = {'A': 'tier A (same camera)', 'B': 'tier B (viewpoint gap)', 'C': 'tier C (appearance gap)',
               'E': 'tier E (embodiment gap: demos by a recoloured agent, without masks; also as mp4)',
-              'D': 'tier D (camera aimed at the task object, 256 px)'}
+              'D': 'tier D (camera aimed at the task object, 256 px)',
+              'K': 'tier K (Franka Kitchen, measured, not tuned on)'}
+PAPER_TABLE1_FRANKA = {  # Average precision, Franka Kitchen with a robot demo (paper Table 1)
+    'P2R': 0.94, 'HuDOR': 0.58, 'ROT': 0.88, 'R3M': 0.62, 'VIP': 0.96, 'GVL': 0.37,
+}
 
 
 def _f(x: float) -> str:
@@ -163,14 +167,22 @@ def write_report(tiers: dict[str, dict[str, Any]], out: Path, command: str,
               '| | P2R | HuDOR(+) | ROT | R3M | VIP | GVL | pixel-MSE | oracle |', '|---|---|---|---|---|---|---|---|---|',
               '| paper Table 1, Meta-World robot demo (AP) | '
               + ' | '.join(_f(PAPER_TABLE1[k]) for k in ('P2R', 'HuDOR', 'ROT', 'R3M', 'VIP', 'GVL')) + ' | - | - |']
-    if 'A' in tiers:
-        s = summarize(tiers['A'])
+    def ours(key: str) -> None:
+        s = summarize(tiers[key])
 
         def ap(method: str) -> str:  # a run need not hold every method
             return _f(s[method]['all']['ap']) if method in s else '-'
 
-        lines.append(f'| ours, tier A (AP) | {ap("p2r")} | {ap("hudor_plus")} | - | - | - | - | {ap("pixel_mse")} '
+        lines.append(f'| ours, tier {key} (AP) | {ap("p2r")} | {ap("hudor_plus")} | - | - | - | - | {ap("pixel_mse")} '
                      f'| {ap("oracle")} |')
+
+    if 'A' in tiers:
+        ours('A')
+    lines.append('| paper Table 1, Franka Kitchen robot demo (AP) | '
+                 + ' | '.join(_f(PAPER_TABLE1_FRANKA[k]) for k in ('P2R', 'HuDOR', 'ROT', 'R3M', 'VIP', 'GVL'))
+                 + ' | - | - |')
+    if 'K' in tiers:
+        ours('K')
     lines += ['', 'Findings, the choices they drove, and the targets: [benchmark_findings.md](benchmark_findings.md).']
     lines += ['', 'What differs in the protocol: the paper scores RL replay-buffer episodes of six Meta-World tasks '
               '(Hammer, DrawerClose, DrawerOpen, BinPicking, ButtonPress, DoorOpen) with CoTracker2 and DINOv2; '

@@ -350,7 +350,7 @@ def run_expert(task: str, seed: int, max_steps: int = MAX_STEPS) -> tuple[bool, 
 #: with ``aim_at_object``.
 CAMERAS = {'front': (-0.2, -1.0, 2.7), 'left': (-1.3, -0.4, 2.6), 'right': (0.7, -0.6, 2.6)}
 SCENE_MIDDLE = (-0.3, 0.5, 2.1)
-CAMERA_FOVY = 60.0
+CAMERA_FOVY = 45.0
 #: The site of each task's object (what ``aim_at_object`` looks at).
 TASK_SITES = {'microwave': 'microhandle_site', 'slide-cabinet': 'slide_site', 'hinge-cabinet': 'hinge_site2',
               'kettle': 'kettle_site', 'light-switch': 'light_site', 'bottom-burner': 'knob2_site',
