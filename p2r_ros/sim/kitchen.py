@@ -236,32 +236,45 @@ def light_switch_expert(ctl: CartesianController) -> Callable[[Any, int], np.nda
                                (round_the_axis, -1.0, _after(0))])
 
 
-def knob_expert(ctl: CartesianController, site: str) -> Callable[[Any, int], np.ndarray]:
+#: How far the wrist turns a knob at most (rad; its goal is about 0.9, and the grip slips a little).
+KNOB_TURN_RAD = 1.2
+#: The knob expert stops turning once its knob is this near its goal (rad).
+KNOB_WITHIN_RAD = 0.05
+
+
+def knob_expert(ctl: CartesianController, site: str, task: str,
+                holds_itself: bool = False) -> Callable[[Any, int], np.ndarray]:
     """Turn a burner on: grasp its knob's ridge (the knob at ``site``; its joint turns to about -0.9 rad about the
-    knob's axis, which points at the robot) and turn the wrist about that axis."""
+    knob's axis, which points at the robot) and turn the wrist about that axis until the knob is at its goal, and
+    further wherever it slips back. ``holds_itself``: so it holds the knob once the task is done (the recorder goes
+    on asking it; for a knob at the arm's reach, where a new controller lets the arm sag and the knob slip)."""
     knob = lambda d: d.site(site).xpos.copy()  # noqa: E731
     front = np.array([0.0, -0.1, 0.0])
     on_ridge = np.array([0.0, -0.03, 0.0])
     last = 3
+    turned = {'rad': 0.0}
 
     def turn(phase: int, steps: int) -> None:
-        if phase == last:
-            ctl.turn_about([0.0, 1.0, 0.0], min(1.2, 0.05 * (steps + 1)))
+        if phase == last and goal_distance(ctl.data, task) > KNOB_WITHIN_RAD:
+            turned['rad'] = min(KNOB_TURN_RAD, turned['rad'] + 0.05)
+            ctl.turn_about([0.0, 1.0, 0.0], turned['rad'])
 
-    return phased_expert(ctl, [(lambda d: knob(d) + front, 1.0, _near(0.02, 50)),
-                               (lambda d: knob(d) + on_ridge, 1.0, _near(0.01, 60)),
-                               (lambda d: knob(d) + on_ridge, -1.0, _after(8)),
-                               (lambda d: knob(d) + on_ridge, -1.0, _after(0))], each_step=turn)
+    policy = phased_expert(ctl, [(lambda d: knob(d) + front, 1.0, _near(0.02, 50)),
+                                 (lambda d: knob(d) + on_ridge, 1.0, _near(0.01, 60)),
+                                 (lambda d: knob(d) + on_ridge, -1.0, _after(8)),
+                                 (lambda d: knob(d) + on_ridge, -1.0, _after(0))], each_step=turn)
+    policy.holds_itself = holds_itself  # type: ignore[attr-defined]
+    return policy
 
 
 def bottom_burner_expert(ctl: CartesianController) -> Callable[[Any, int], np.ndarray]:
     """The bottom burner's knob (``knob2_site``, joint ``knob_Joint_2``, to -0.88 rad)."""
-    return knob_expert(ctl, 'knob2_site')
+    return knob_expert(ctl, 'knob2_site', 'bottom-burner')
 
 
 def top_burner_expert(ctl: CartesianController) -> Callable[[Any, int], np.ndarray]:
     """The top burner's knob (``knob4_site``, joint ``knob_Joint_4``, to -0.92 rad)."""
-    return knob_expert(ctl, 'knob4_site')
+    return knob_expert(ctl, 'knob4_site', 'top-burner', holds_itself=True)
 
 
 def kettle_expert(ctl: CartesianController) -> Callable[[Any, int], np.ndarray]:
@@ -293,7 +306,11 @@ def make_expert(task: str, env: Any, **controller: Any) -> Callable[[Any, int], 
     if task not in EXPERTS:
         msg = f'no scripted expert for the kitchen task {task!r} yet; there is one for: {", ".join(EXPERTS)}'
         raise ValueError(msg)
-    return EXPERTS[task](CartesianController(env, **controller))
+    ctl = CartesianController(env, **controller)
+    policy = EXPERTS[task](ctl)
+    policy.controller = ctl  # type: ignore[attr-defined]  # what holds the arm still once the task is done
+    policy.holds_itself = getattr(policy, 'holds_itself', False)  # type: ignore[attr-defined]
+    return policy
 
 
 #: How far a seed moves the start (FrankaKitchen-v1's own reset varies only its sensor noise): the arm's joints
@@ -379,9 +396,14 @@ def kitchen_policy(task: str, mode: str, params: dict[str, Any], rng: np.random.
         return lambda obs, t: rng.uniform(-1, 1, 9).astype(np.float32)
     offset = {'offset_target': params.get('offset', (0.05, 0.0, 0.0)), 'wrong_way': WRONG_WAY_OFFSET_M}.get(mode)
     expert = make_expert(task, env, **({'target_offset': offset} if offset is not None else {}))
+    def keeps_controller(policy: Callable[[Any, int], np.ndarray]) -> Callable[[Any, int], np.ndarray]:
+        policy.controller = expert.controller  # type: ignore[attr-defined]
+        policy.holds_itself = expert.holds_itself  # type: ignore[attr-defined]
+        return policy
+
     if mode == 'noisy':
         sigma = float(params.get('sigma', 0.3))
-        return lambda obs, t: np.clip(expert(obs, t) + rng.normal(0, sigma, 9), -1, 1).astype(np.float32)
+        return keeps_controller(lambda obs, t: np.clip(expert(obs, t) + rng.normal(0, sigma, 9), -1, 1).astype(np.float32))
     if mode in ('stop_after', 'stop_short'):
         k = int(params['k'])
         last = {'grip': 1.0}
@@ -395,8 +417,8 @@ def kitchen_policy(task: str, mode: str, params: dict[str, Any], rng: np.random.
             out[7:] = last['grip']
             return out
 
-        return stopper
-    return lambda obs, t: expert(obs, t).astype(np.float32)
+        return keeps_controller(stopper)
+    return keeps_controller(lambda obs, t: expert(obs, t).astype(np.float32))
 
 
 class KitchenEpisode:
@@ -458,12 +480,13 @@ class KitchenEpisode:
         d = goal_distance(self.data, self.spec.task)
         self._hold_trail.append(d)
         gaining = len(self._hold_trail) < 4 or d < min(self._hold_trail[:-3]) - 1e-3
-        if self._holder is None and self._policy is not None and d > HOLD_INSIDE and gaining:
+        if self._policy is not None and (getattr(self._policy, 'holds_itself', False)
+                                         or (self._holder is None and d > HOLD_INSIDE and gaining)):
             return self._policy(self.obs, self._steps)
         if self._holder is None:
             self._holder = CartesianController(self.env)
             self._holder.R_target = self.data.site_xmat[self._holder.site].reshape(3, 3).copy()
-            self._hold_at = self._holder.position
+            self._hold_at = self._holder.position - self._holder.target_offset
         out = self._holder.action(self._hold_at, 0.0).astype(np.float32)
         out[7:] = np.asarray(action)[7:9]
         return out
