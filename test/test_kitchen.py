@@ -88,3 +88,17 @@ def test_kitchen_modes_fail_where_they_should(tmp_path):
     for mode, params in (('stop_after', {'k': 30}), ('offset_target', {'offset': [0.0, 0.0, 0.08]}), ('random', {})):
         _, summary = _record(tmp_path, mode, mode=mode, params=params, seed=11)
         assert not summary['ever_success'], (mode, summary['env_return'])
+
+
+def test_the_default_ranks_the_bundled_kitchen_successes_above_its_failures():
+    """``bags/kitchen/slide-cabinet``: a demo and four rollouts (two succeed), replayed like the Meta-World bags."""
+    from conftest import BAGS, bag_summary
+
+    from p2r_ros.bench.quality import evaluate_task
+
+    task = BAGS / 'kitchen' / 'slide-cabinet'
+    outcomes = [bag_summary(p)['success'] for p in sorted(task.glob('rollout_*'))]
+    assert sorted(outcomes) == [False, False, True, True]
+    res = evaluate_task(str(task), ('p2r',))
+    assert res['methods']['p2r']['failed'] == 0
+    assert res['methods']['p2r']['all']['ap'] == 1.0
