@@ -102,3 +102,12 @@ def test_the_default_ranks_the_bundled_kitchen_successes_above_its_failures():
     res = evaluate_task(str(task), ('p2r',))
     assert res['methods']['p2r']['failed'] == 0
     assert res['methods']['p2r']['all']['ap'] == 1.0
+
+
+def test_the_cli_refuses_a_kitchen_camera_or_task_it_does_not_have_in_one_line(tmp_path):
+    cases = ((['--task', 'microwave', '--camera', 'corner3'], "unknown kitchen camera 'corner3'; choose from front"),
+             (['--task', 'hinge-cabinet'], 'no kitchen expert for hinge-cabinet; the kitchen tasks are'))
+    for extra, says in cases:
+        res = subprocess.run([sys.executable, '-m', 'p2r_ros.cli.sim', 'record', '--env', 'kitchen', '--out',
+                              str(tmp_path / 'x'), *extra], capture_output=True, text=True, timeout=120)
+        assert res.returncode != 0 and says in res.stderr and 'Traceback' not in res.stderr, res.stderr[-800:]

@@ -207,6 +207,12 @@ def main(argv: list[str] | None = None) -> int:
 
         args.tasks = list(EXPERTS) if args.env == 'kitchen' else list(DEFAULT_TASKS)
     _check_tasks([args.task] if args.cmd == 'record' else args.tasks, args.env)
+    if args.env == 'kitchen':
+        from p2r_ros.sim.kitchen import CAMERAS
+
+        for cam in (args.camera, getattr(args, 'rollout_camera', None)):
+            if cam is not None and cam not in CAMERAS:
+                raise P2RError(f'unknown kitchen camera {cam!r}; choose from {", ".join(CAMERAS)}')
     if args.cmd == 'record':
         try:
             params = json.loads(args.params)

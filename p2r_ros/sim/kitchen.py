@@ -306,9 +306,7 @@ def make_expert(task: str, env: Any, **controller: Any) -> Callable[[Any, int], 
     if task not in EXPERTS:
         msg = f'no scripted expert for the kitchen task {task!r} yet; there is one for: {", ".join(EXPERTS)}'
         raise ValueError(msg)
-    ctl = CartesianController(env, **controller)
-    policy = EXPERTS[task](ctl)
-    policy.controller = ctl  # type: ignore[attr-defined]  # what holds the arm still once the task is done
+    policy = EXPERTS[task](CartesianController(env, **controller))
     policy.holds_itself = getattr(policy, 'holds_itself', False)  # type: ignore[attr-defined]
     return policy
 
@@ -396,14 +394,15 @@ def kitchen_policy(task: str, mode: str, params: dict[str, Any], rng: np.random.
         return lambda obs, t: rng.uniform(-1, 1, 9).astype(np.float32)
     offset = {'offset_target': params.get('offset', (0.05, 0.0, 0.0)), 'wrong_way': WRONG_WAY_OFFSET_M}.get(mode)
     expert = make_expert(task, env, **({'target_offset': offset} if offset is not None else {}))
-    def keeps_controller(policy: Callable[[Any, int], np.ndarray]) -> Callable[[Any, int], np.ndarray]:
-        policy.controller = expert.controller  # type: ignore[attr-defined]
+    def as_expert(policy: Callable[[Any, int], np.ndarray]) -> Callable[[Any, int], np.ndarray]:
+        """``policy`` with the expert's ``holds_itself`` (see :meth:`KitchenEpisode.hold`)."""
         policy.holds_itself = expert.holds_itself  # type: ignore[attr-defined]
         return policy
 
     if mode == 'noisy':
         sigma = float(params.get('sigma', 0.3))
-        return keeps_controller(lambda obs, t: np.clip(expert(obs, t) + rng.normal(0, sigma, 9), -1, 1).astype(np.float32))
+        return as_expert(lambda obs, t: np.clip(expert(obs, t) + rng.normal(0, sigma, 9), -1, 1)
+                         .astype(np.float32))
     if mode in ('stop_after', 'stop_short'):
         k = int(params['k'])
         last = {'grip': 1.0}
@@ -417,8 +416,8 @@ def kitchen_policy(task: str, mode: str, params: dict[str, Any], rng: np.random.
             out[7:] = last['grip']
             return out
 
-        return keeps_controller(stopper)
-    return keeps_controller(lambda obs, t: expert(obs, t).astype(np.float32))
+        return as_expert(stopper)
+    return as_expert(lambda obs, t: expert(obs, t).astype(np.float32))
 
 
 class KitchenEpisode:
@@ -475,8 +474,8 @@ class KitchenEpisode:
     def hold(self, action: np.ndarray) -> np.ndarray:
         """Asked each step once the task is done: the policy goes on while it brings the task's joints nearer
         their goal, until they are within :data:`HOLD_INSIDE` of it (the environment's threshold is wide, and a
-        stopped arm sags a little); then the end effector is held where it is (the Cartesian controller), the
-        fingers as ``action`` had them."""
+        stopped arm sags a little), and always where it ``holds_itself``; then the end effector is held where it
+        is (a new Cartesian controller), the fingers as ``action`` had them."""
         d = goal_distance(self.data, self.spec.task)
         self._hold_trail.append(d)
         gaining = len(self._hold_trail) < 4 or d < min(self._hold_trail[:-3]) - 1e-3
