@@ -19,7 +19,7 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 from p2r_ros.cli.common import ArgumentParser, add_config_flags, cli_errors, configs_from, parse_overrides
 from p2r_ros.config import scorer_config
@@ -39,8 +39,6 @@ TIER_OPTIONS = {
     'K': {'env': 'kitchen', 'camera': 'front', 'aim_at_object': True, 'max_steps': 280, 'stride': 3},
 }
 TIERS = tuple(TIER_OPTIONS)
-#: The kitchen tasks of tier K (every one with a scripted expert; the hinge cabinet has none).
-KITCHEN_TIER_TASKS = ('microwave', 'slide-cabinet', 'light-switch', 'bottom-burner', 'top-burner', 'kettle')
 
 
 def _generate(data: Path, tier: str, episodes: int, demos: int) -> None:
@@ -53,7 +51,12 @@ def _generate(data: Path, tier: str, episodes: int, demos: int) -> None:
             _generate(data, 'A', episodes, demos)
         _link_rollouts(data / 'tierA', out)
         episodes = 0
-    tasks = KITCHEN_TIER_TASKS if TIER_OPTIONS[tier].get('env') == 'kitchen' else DEFAULT_TASKS
+    if TIER_OPTIONS[tier].get('env') == 'kitchen':  # every kitchen task with a scripted expert
+        from p2r_ros.sim.kitchen import EXPERTS
+
+        tasks: Sequence[str] = tuple(EXPERTS)
+    else:
+        tasks = DEFAULT_TASKS
     specs = plan_dataset(tasks, episodes, out, demos=demos, **{'stride': 2, **TIER_OPTIONS[tier]})
     errors = [r for r in build_dataset(specs, out, workers=2) if 'error' in r]
     if errors:

@@ -144,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     td.add_argument('--tasks', nargs='+', default=list(TRACK_TASKS),
                     help='Meta-World training tasks (default: all of the allowed list)')
     td.add_argument('--frames', type=int, default=24, help='frames per clip (default 24)')
-    td.add_argument('--episode-frames', type=int, default=0,
+    td.add_argument('--episode-frames', type=int, default=None,
                     help='frames per Meta-World clip, if not --frames (an episode has about 76)')
     td.add_argument('--clips-per-episode', type=int, default=3, help='clips cut from each Meta-World episode (default 3)')
     td.add_argument('--seed', type=int, default=0, help='another seed gives a disjoint set (validation: 1)')
@@ -172,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
 
         scenes, episodes = plan_trackdata(args.out, scenes=args.scenes, episodes=args.episodes, seed=args.seed,
                                           frames=args.frames, tasks=tuple(args.tasks),
-                                          episode_frames=args.episode_frames or None,
+                                          episode_frames=args.episode_frames,
                                           clips_per_episode=args.clips_per_episode)
         results = build_trackdata(scenes, episodes, workers=args.workers)
         errors = [r for r in results if 'error' in r]
@@ -207,12 +207,15 @@ def main(argv: list[str] | None = None) -> int:
 
         args.tasks = list(EXPERTS) if args.env == 'kitchen' else list(DEFAULT_TASKS)
     _check_tasks([args.task] if args.cmd == 'record' else args.tasks, args.env)
-    if args.env == 'kitchen':
-        from p2r_ros.sim.kitchen import CAMERAS
+    if args.env == 'kitchen':  # before any worker starts: the episode refuses it too, but one per process
+        from p2r_ros.sim.kitchen import require_camera
 
         for cam in (args.camera, getattr(args, 'rollout_camera', None)):
-            if cam is not None and cam not in CAMERAS:
-                raise P2RError(f'unknown kitchen camera {cam!r}; choose from {", ".join(CAMERAS)}')
+            if cam is not None:
+                try:
+                    require_camera(cam)
+                except ValueError as err:
+                    raise P2RError(str(err)) from None
     if args.cmd == 'record':
         try:
             params = json.loads(args.params)

@@ -300,12 +300,17 @@ EXPERTS: dict[str, Callable[[CartesianController], Callable[[Any, int], np.ndarr
     'bottom-burner': bottom_burner_expert, 'top-burner': top_burner_expert, 'kettle': kettle_expert}
 
 
-def make_expert(task: str, env: Any, **controller: Any) -> Callable[[Any, int], np.ndarray]:
-    """The scripted expert of ``task`` for ``env`` (after its reset); ``controller``: the
-    :class:`CartesianController`'s settings (``target_offset``, say)."""
+def require_expert(task: str) -> None:
+    """Raise a ValueError naming the tasks that have one unless ``task`` has a scripted expert."""
     if task not in EXPERTS:
         msg = f'no scripted expert for the kitchen task {task!r} yet; there is one for: {", ".join(EXPERTS)}'
         raise ValueError(msg)
+
+
+def make_expert(task: str, env: Any, **controller: Any) -> Callable[[Any, int], np.ndarray]:
+    """The scripted expert of ``task`` for ``env`` (after its reset); ``controller``: the
+    :class:`CartesianController`'s settings (``target_offset``, say)."""
+    require_expert(task)
     policy = EXPERTS[task](CartesianController(env, **controller))
     policy.holds_itself = getattr(policy, 'holds_itself', False)  # type: ignore[attr-defined]
     return policy
@@ -375,6 +380,12 @@ TASK_SITES = {'microwave': 'microhandle_site', 'slide-cabinet': 'slide_site', 'h
 WRONG_WAY_OFFSET_M = (0.10, 0.0, 0.0)
 
 
+def require_camera(name: str) -> None:
+    """Raise a ValueError naming the kitchen's cameras unless ``name`` is one of :data:`CAMERAS`."""
+    if name not in CAMERAS:
+        raise ValueError(f'unknown kitchen camera {name!r}; choose from {", ".join(CAMERAS)}')
+
+
 def agent_bodies(model: Any) -> set[int]:
     """The Franka's bodies: ``panda0_link0`` and everything below it."""
     from p2r_ros.sim.recorder import _descendants
@@ -428,8 +439,7 @@ class KitchenEpisode:
     is the environment's 59 numbers (the robot's and the objects' joint positions and velocities)."""
 
     def __init__(self, spec: Any) -> None:
-        if spec.task not in EXPERTS:
-            raise ValueError(f'no scripted expert for the kitchen task {spec.task!r}; choose from {", ".join(EXPERTS)}')
+        require_expert(spec.task)
         self.spec = spec
         self.env = make_kitchen_env(spec.task, spec.max_steps + 1)
         self.obs = reset_kitchen(env=self.env, seed=spec.seed)['observation'].astype(np.float32)
@@ -452,8 +462,7 @@ class KitchenEpisode:
         from p2r_ros.sim.recorder import aim_camera
 
         spec = self.spec
-        if spec.camera not in CAMERAS:
-            raise ValueError(f'unknown kitchen camera {spec.camera!r}; choose from {", ".join(CAMERAS)}')
+        require_camera(spec.camera)
         cam_id = self.model.camera('left_cap').id
         self.model.cam_pos[cam_id] = CAMERAS[spec.camera]
         target = self.data.site(TASK_SITES[spec.task]).xpos.copy() if spec.aim_at_object else np.array(SCENE_MIDDLE)
@@ -485,7 +494,7 @@ class KitchenEpisode:
         if self._holder is None:
             self._holder = CartesianController(self.env)
             self._holder.R_target = self.data.site_xmat[self._holder.site].reshape(3, 3).copy()
-            self._hold_at = self._holder.position - self._holder.target_offset
+            self._hold_at = self._holder.position
         out = self._holder.action(self._hold_at, 0.0).astype(np.float32)
         out[7:] = np.asarray(action)[7:9]
         return out
