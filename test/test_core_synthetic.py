@@ -303,3 +303,63 @@ def test_value_order_correlation_is_spearman_with_time():
     keep = np.isfinite(r)
     assert value_order_correlation(r) == pytest.approx(spearmanr(r[keep], np.flatnonzero(keep)).statistic)
     assert np.isnan(value_order_correlation(np.ones(5))) and np.isnan(value_order_correlation([1.0, 2.0]))
+
+
+def _object_under_a_passing_arm(frames: int = 36, *, masks: bool = True):
+    """The arm of :func:`_arm_over_a_table` (with its mask, or none) sweeps over a textured table, while a textured
+    20 px square (0.9 m) slides right from frame 10. Returns the frames and the square's first-frame box."""
+    from synthetic import texture
+
+    from p2r_ros.core.types import Frame
+
+    base, _ = _arm_over_a_table(frames)
+    square = np.repeat(texture(20, 20, 7)[..., None], 3, axis=2)
+    table, _ = _arm_over_a_table(1)
+    out = []
+    for t, f in enumerate(base):
+        rgb, depth = table[0].rgb.copy(), np.full((H, W), 1.0, np.float32)
+        x = 20 + int(round(1.5 * max(0, t - 10)))
+        rgb[60:80, x:x + 20], depth[60:80, x:x + 20] = square, 0.9
+        arm = f.depth < 0.9  # the arm's columns
+        rgb[arm], depth[arm] = f.rgb[arm], 0.8
+        out.append(Frame(rgb=rgb, stamp_ns=t, depth=depth, K=f.K, agent_mask=arm if masks else None))
+    return out, (20.0, 60.0, 40.0, 80.0)
+
+
+def test_departure_is_seen_where_a_surface_leaves_not_where_an_arm_passes():
+    from p2r_ros.core.demo import departed_at_seeds
+
+    frames, (u0, v0, u1, v1) = _object_under_a_passing_arm()
+    seeds = grid_points(H, W, 24)
+    departed = departed_at_seeds(frames, seeds, scorer_config())
+    def inside(grow):
+        return (seeds[:, 0] >= u0 - grow) & (seeds[:, 0] < u1 + grow) & (seeds[:, 1] >= v0 - grow) & (seeds[:, 1] < v1 + grow)
+
+    on_square = inside(0.0)
+    # The square's trailing part uncovers the table (farther); the table never shows anything farther than
+    # itself, though the arm covers all of it once and the square slides over some of it. (A seed within a
+    # pixel and a half of the square's edge takes the square's depth: the nearer surface of its 3x3 window.)
+    assert departed[on_square].sum() >= 6
+    assert not departed[~inside(1.5)].any()
+    # A flying pixel (one frame, one pixel, 0.5 m too far) is no departure.
+    flying = [type(f)(rgb=f.rgb, stamp_ns=f.stamp_ns, depth=f.depth.copy(), K=f.K) for f in frames]
+    u, v = np.rint(seeds[~inside(1.5)][0]).astype(int)
+    flying[5].depth[v, u] = 1.5
+    assert not departed_at_seeds(flying, seeds, scorer_config())[~inside(1.5)].any()
+
+
+@pytest.mark.parametrize('masks', [True, False])
+def test_departure_selection_keeps_the_object_and_not_the_dragged_table(masks):
+    """Where no rigid object is kept, the kept points are those whose surface the depth saw leave: the
+    square's, not the table's that the arm passes over, with the demo's agent masks or without them."""
+    from p2r_ros.core.demo import select_seeds
+
+    frames, (u0, v0, u1, v1) = _object_under_a_passing_arm(masks=masks)
+    sel = select_seeds(frames, scorer_config(point_selection='motion', grid_size=16))
+    kept = sel.seeds[sel.keep]
+    on_square = (kept[:, 0] >= u0 - 0.5) & (kept[:, 0] < u1) & (kept[:, 1] >= v0 - 0.5) & (kept[:, 1] < v1)
+    assert sel.counts.get('departure_selection') == 1, sel.counts
+    assert len(kept) >= 10 and on_square.mean() >= 0.9, (len(kept), on_square.mean(), sel.counts)
+    # Without depth the motion selection is used as it was.
+    no_depth = [type(f)(rgb=f.rgb, stamp_ns=f.stamp_ns, agent_mask=f.agent_mask) for f in frames]
+    assert 'departure_selection' not in select_seeds(no_depth, scorer_config(point_selection='motion')).counts

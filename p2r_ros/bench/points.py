@@ -105,6 +105,7 @@ def evaluate_demo(demo_path: Path, rollout_paths: list[Path], config: Any) -> di
     kept_on = on_moved_any[keep]
     per_body = {int(b): int((seed_body[keep] == b).sum()) for b in moved}
     out['selection'] = {
+        'off_moved': _off_moved(sel, keep & ~on_moved_any, seed_body, truth, true),
         'kept': int(keep.sum()),
         'precision': float(kept_on.mean()) if keep.any() else 0.0,
         'coverage': float(np.mean([per_body[b] >= COVERED_MIN_POINTS for b in moved])) if moved else float('nan'),
@@ -158,6 +159,23 @@ def evaluate_demo(demo_path: Path, rollout_paths: list[Path], config: Any) -> di
     out['rollouts'] = rollouts
     out['rollout_means'] = _rollout_means(rollouts)
     return out
+
+
+#: A kept point's track that strays this far (px, the demo's own) from its true track was dragged.
+DRAGGED_PX = 3.0
+
+
+def _off_moved(sel: Any, off: np.ndarray, seed_body: np.ndarray, truth: Any, true: Any) -> dict[str, int]:
+    """Why the kept points ``off`` (not on a moved body) were kept: on the agent in the first frame
+    (``agent``); their track strayed more than :data:`DRAGGED_PX` from the truth, where something covered
+    the point at some frame (``covered_dragged``) or nothing did (``dragged``); or neither (``other``)."""
+    idx = np.flatnonzero(off)
+    agent = np.isin(seed_body[idx], truth.agent_bodies)
+    stray = np.linalg.norm(sel.tracks[:, idx] - true.tracks[:, idx], axis=2)
+    dragged = (np.nan_to_num(stray, nan=0.0) > DRAGGED_PX).any(axis=0) & ~agent
+    covered = (~true.visible[:, idx]).any(axis=0)
+    return {'agent': int(agent.sum()), 'covered_dragged': int((dragged & covered).sum()),
+            'dragged': int((dragged & ~covered).sum()), 'other': int((~agent & ~dragged).sum())}
 
 
 def _rollout_means(rollouts: list[dict[str, Any]]) -> dict[str, Any]:
@@ -217,6 +235,8 @@ def _demo_row(d: dict[str, Any]) -> dict[str, float]:
     row = {'precision': s['precision'], 'coverage': s['coverage'], 'kept': s['kept'],
            'oracle_points': d['oracle_points'], 'oracle_coverage': s['oracle_coverage'],
            'match_kept': rm['match_kept'], 'match_oracle': rm['match_oracle']}
+    for k, v in s.get('off_moved', {}).items():
+        row[f'off_{k}'] = v
     for sub in ('kept', 'kept_on_moved', 'oracle'):
         for m in DEMO_KEYS:
             row[f'demo_{sub}_{m}'] = dt[sub][m]
@@ -249,11 +269,13 @@ def format_table(summary: dict[str, dict[str, float]], title: str) -> str:
         return '-' if x is None or not np.isfinite(x) else f'{x:.{nd}f}'
 
     lines = [f'### {title}', '',
-             '| task | precision (min) | coverage (min) | kept | oracle points | matched within 3 px: kept / oracle |',
-             '|---|---|---|---|---|---|']
+             '| task | precision (min) | coverage (min) | kept | kept off the moved bodies: on the agent / dragged, '
+             'covered / dragged / other | oracle points | matched within 3 px: kept / oracle |',
+             '|---|---|---|---|---|---|---|']
     for task, s in summary.items():
+        off = ' / '.join(f(s.get(f'off_{k}', np.nan), 1) for k in ('agent', 'covered_dragged', 'dragged', 'other'))
         lines.append(f'| {task} | {f(s["precision"])} ({f(s.get("min_precision", np.nan))}) | '
-                     f'{f(s["coverage"])} ({f(s.get("min_coverage", np.nan))}) | {f(s["kept"], 1)} | '
+                     f'{f(s["coverage"])} ({f(s.get("min_coverage", np.nan))}) | {f(s["kept"], 1)} | {off} | '
                      f'{f(s["oracle_points"], 1)} | {f(s["match_kept"])} / {f(s["match_oracle"])} |')
     lines += ['', '| task | demo, kept: δ_avg / OA / AJ / goal error | demo, kept on moved bodies | demo, oracle | '
               'rollouts, kept: δ_avg / OA / AJ | rollouts, oracle |', '|---|---|---|---|---|---|']

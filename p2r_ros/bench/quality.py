@@ -35,10 +35,12 @@ METHODS: dict[str, tuple[str, dict[str, Any], str]] = {
     'p2r_lk': ('p2r', {'tracker': 'lk'}, 'P2R with the Lucas-Kanade tracker (the fast option)'),
     'p2r_ptrack': ('p2r', {'tracker': 'ptrack'}, 'P2R with the ptrack tracker (trained here: p2r-train tracker)'),
     'p2r_3d': ('p2r', {'point_dims': 'auto'}, 'P2R with 3-D points (metres) and the rollout\'s rigid filter'),
-    'p2r_motion': ('p2r', {'point_selection': 'motion'}, 'P2R keeping the moving tracks that are not the agent\'s '
-                   '(the point selection before rigid)'),
-    'p2r_3d_motion': ('p2r', {'point_dims': 'auto', 'point_selection': 'motion'}, 'P2R with 3-D points and the motion '
-                      'selection (the default before this release)'),
+    'p2r_motion': ('p2r', {'point_selection': 'motion', 'departure_check': False}, 'P2R keeping the moving tracks '
+                   'that are not the agent\'s (the point selection before rigid)'),
+    'p2r_3d_motion': ('p2r', {'point_dims': 'auto', 'point_selection': 'motion', 'departure_check': False}, 'P2R with '
+                      '3-D points and the motion selection'),
+    'p2r_nodeparture': ('p2r', {'departure_check': False}, 'P2R without the departure check (where the rigid '
+                        'selection keeps nothing, the motion selection as it is)'),
     'p2r_3d_nofilter': ('p2r', {'point_dims': 'auto', 'rigid_filter': False}, 'P2R with 3-D points, without the '
                         'rollout\'s rigid filter'),
     'p2r_ncc': ('p2r', {'matcher': 'ncc'}, 'P2R with the ncc matcher'),

@@ -85,6 +85,36 @@ def unchanged_at_seeds(frames: Sequence[Frame], seeds: np.ndarray, *, patch: int
     return result
 
 
+def departed_at_seeds(frames: Sequence[Frame], seeds: np.ndarray, config: Any, *, min_frames: int = 2) -> np.ndarray:
+    """``(N,) bool``: the surface at each seed left its first-frame pixel, as the depth there shows it.
+
+    A fixed camera sees a surface that stays put at its own depth, or sees something nearer in front of it
+    (the arm passing over it, an object sliding over it); it never sees farther than that surface until the
+    surface itself goes. So a seed whose depth, in at least ``min_frames`` later frames, is farther than the
+    first frame's by more than the depth tolerance (``depth_tolerance_m`` plus ``depth_tolerance_fraction`` of
+    the depth) is on something that moved. The test reads pixels, not tracks: a tracker that drags a
+    background point along cannot make it pass. The depth is the 25th percentile of a 3x3 window
+    (:func:`~p2r_ros.core.geometry.sample_depth`), so that a flying pixel at an edge does not count as farther.
+    A surface that moves only towards the camera, or within its own outline, does not pass.
+    Seeds without valid depth in the first frame do not pass. Frames without depth are skipped.
+    """
+    from p2r_ros.core.geometry import sample_depth
+
+    n = len(seeds)
+    if n == 0 or frames[0].depth is None:
+        return np.zeros(n, bool)
+    rng = {'min_depth': config.min_depth_m, 'max_depth': config.max_depth_m, 'radius': 1}
+    d0 = sample_depth(frames[0].depth, seeds, **rng)
+    tol = config.depth_tolerance_m + config.depth_tolerance_fraction * np.nan_to_num(d0, nan=0.0)
+    farther = np.zeros(n, int)
+    for f in frames[1:]:
+        if f.depth is None:
+            continue
+        d = sample_depth(f.depth, seeds, **rng)
+        farther += (np.isfinite(d) & np.isfinite(d0) & (d > d0 + tol)).astype(int)
+    return farther >= min_frames
+
+
 def _uses_masks(masks: Sequence[np.ndarray | None], config: Any) -> bool:
     """Whether the demo's agent masks are used: ``use_agent_mask`` and a mask with every frame."""
     return bool(config.use_agent_mask) and all(m is not None for m in masks)
@@ -105,6 +135,8 @@ def select_task_points(
     config: Any,
     *,
     frames: Sequence[Frame] | None = None,
+    departed: np.ndarray | None = None,
+    lost_test: bool = True,
 ) -> tuple[np.ndarray, dict[str, int]]:
     """Decide which demo tracks are task-relevant object points.
 
@@ -112,6 +144,12 @@ def select_task_points(
         tracks: ``(H, N, 2)`` pixels. visible: ``(H, N)`` bool.
         masks: per-frame agent masks (``None`` where unknown).
         frames: the demo frames, for change detection at the seeds (:func:`unchanged_at_seeds`).
+        departed: ``(N,) bool`` seeds whose surface was seen to leave (:func:`departed_at_seeds`), or None:
+            where given, the others are stationary, whatever their tracks did. With it and agent masks, the
+            agent is the masks' alone: the motion-onset heuristic would take an object that the agent
+            reaches early for the agent.
+        lost_test: drop tracks that are hidden for long or at the end (off where ``departed`` already
+            vouches for the point: an object the gripper holds is hidden at the end).
 
     Returns:
         ``(N,) bool`` keep flags, and counts of what was dropped and why.
@@ -123,21 +161,25 @@ def select_task_points(
     # With masks, points on the agent in the first frame go too, beside the motion onset. (Measured
     # on the benchmark: the two together beat either alone, and later mask tests, such as "on the
     # agent at the end", drop the very object points the gripper holds; see docs/benchmarks.md.)
-    agent = _moves_early(disp, config)
+    agent = _moves_early(disp, config) if departed is None or not have_masks else np.zeros(N, bool)
     if have_masks:
         reach = config.agent_mask_dilate_px + config.lk_window_px // 2
         agent |= mask_at(dilate_mask(masks[0], config.agent_mask_dilate_px), tracks[0])
         near_agent = np.stack([mask_at(dilate_mask(m, reach), tracks[t]) for t, m in enumerate(masks)])
     # The goal is the last frame: a point not seen near it is unreliable; so is one the tracker lost
     # for a while with no agent to explain it (occluded by the moving object, then re-found elsewhere).
-    lost = (visible.mean(axis=0) < 0.5) | ~visible[-max(1, H // 5):].any(axis=0)
-    unexplained = ~visible & ~near_agent if have_masks else ~visible
-    lost |= _longest_run(unexplained) > max(3, H // 10)
+    lost = np.zeros(N, bool)
+    if lost_test:
+        lost = (visible.mean(axis=0) < 0.5) | ~visible[-max(1, H // 5):].any(axis=0)
+        unexplained = ~visible & ~near_agent if have_masks else ~visible
+        lost |= _longest_run(unexplained) > max(3, H // 10)
     moving_ref = np.percentile(max_disp[~agent], 90) if (~agent).any() else 0.0
     threshold = max(config.min_motion_px, config.min_motion_fraction * moving_ref)
     stationary = max_disp < threshold
     if frames is not None:
         stationary |= unchanged_at_seeds(frames, tracks[0], use_masks=have_masks)
+    if departed is not None:
+        stationary |= ~departed
     keep = ~agent & ~stationary & ~lost
     counts = {
         'seeded': int(N),
@@ -300,21 +342,51 @@ def select_seeds(frames: Sequence[Frame], config: Any) -> SeedSelection:
     kept (:func:`select_task_points`).
     """
     frames = list(frames)
-    if config.point_selection == 'rigid' and demo_has_depth(frames, config):
+    counts: dict[str, int] = {}
+    depth = demo_has_depth(frames, config)
+    if config.point_selection == 'rigid' and depth:
         sel = _rigid_selection(frames, config)
         if sel.keep.any():
             return sel
-        counts = sel.counts
-    else:
-        counts = {}
+        counts = {k: v for k, v in sel.counts.items() if k.startswith('rigid_')}
+    if depth and config.departure_check:
+        sel = _departed_selection(frames, config)
+        if sel.keep.sum() >= MIN_DEPARTED_POINTS:
+            sel.counts.update(counts)
+            return sel
+        counts['departed_kept'] = int(sel.keep.sum())
     h, w = frames[0].size
     seeds = grid_points(h, w, config.grid_size)
     tracks, visible = track_sequence(make_tracker(config), frames, seeds)
     keep, motion_counts = select_task_points(tracks, visible, [f.agent_mask for f in frames], config, frames=frames)
     if counts:
         motion_counts['fallback_motion'] = 1
-        motion_counts.update({k: v for k, v in counts.items() if k.startswith('rigid_')})
+        motion_counts.update(counts)
     return SeedSelection(seeds, tracks, visible, keep, motion_counts)
+
+
+#: The departure selection is used when it keeps at least this many points.
+MIN_DEPARTED_POINTS = 3
+
+
+def _departed_selection(frames: Sequence[Frame], config: Any) -> SeedSelection:
+    """The moving points that are not the agent's, among the seeds whose surface the depth shows leaving
+    (:func:`departed_at_seeds`): the grid and dense seeds where the scene changed, tracked with the agent
+    hidden where masks are used. Tracks that the gripper hides at the end stay (the departure vouches
+    for them). At most ``max_demo_points`` are kept, spread over the kept region."""
+    h, w = frames[0].size
+    extra = dense_seeds(changed_region(frames, config), w / config.grid_size)
+    seeds = np.vstack([grid_points(h, w, config.grid_size), extra]).astype(np.float32)
+    departed = departed_at_seeds(frames, seeds, config)
+    tracks, visible = track_sequence(_demo_tracker(config), frames, seeds)
+    keep, counts = select_task_points(tracks, visible, [f.agent_mask for f in frames], config, frames=frames,
+                                      departed=departed, lost_test=False)
+    idx = np.flatnonzero(keep)
+    if len(idx) > config.max_demo_points:
+        keep[np.setdiff1d(idx, idx[_spread(seeds[idx], config.max_demo_points)])] = False
+    counts.update({'dense_seeds': int(len(extra)), 'departed': int(departed.sum()), 'kept': int(keep.sum()),
+                   'departure_selection': 1})
+    return SeedSelection(seeds, tracks, visible, keep, counts)
 
 
 def _find_objects(frames: Sequence[Frame], config: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, Any, dict[str, int]]:
