@@ -384,9 +384,33 @@ def _departed_selection(frames: Sequence[Frame], config: Any) -> SeedSelection:
     idx = np.flatnonzero(keep)
     if len(idx) > config.max_demo_points:
         keep[np.setdiff1d(idx, idx[_spread(seeds[idx], config.max_demo_points)])] = False
+    group = np.full(len(seeds), -1)
+    group[keep] = _clusters(seeds[keep], 2.0 * w / config.grid_size)
     counts.update({'dense_seeds': int(len(extra)), 'departed': int(departed.sum()), 'kept': int(keep.sum()),
-                   'departure_selection': 1})
-    return SeedSelection(seeds, tracks, visible, keep, counts)
+                   'departure_selection': 1, 'departure_groups': int(group.max() + 1)})
+    return SeedSelection(seeds, tracks, visible, keep, counts, group=group)
+
+
+def _clusters(points: np.ndarray, link: float) -> np.ndarray:
+    """``(n,) int``: the groups of ``points`` that chains of steps of at most ``link`` px join (0, 1, ...)."""
+    n = len(points)
+    label = np.full(n, -1)
+    if n == 0:
+        return label
+    near = np.linalg.norm(points[:, None] - points[None], axis=2) <= link
+    g = 0
+    for i in range(n):
+        if label[i] >= 0:
+            continue
+        stack = [i]
+        label[i] = g
+        while stack:
+            j = stack.pop()
+            for k in np.flatnonzero(near[j] & (label < 0)):
+                label[k] = g
+                stack.append(k)
+        g += 1
+    return label
 
 
 def _find_objects(frames: Sequence[Frame], config: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, Any, dict[str, int]]:
