@@ -19,7 +19,7 @@
     point_dims: "2d"
     use_agent_mask: true
     point_selection: "rigid"
-    departure_check: true
+    departure_check: false
     max_demo_points: 48
     rigid_filter: true
     rigid_filter_threshold_m: 0.02

@@ -137,11 +137,12 @@ SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
               'that move rigidly in 3-D, each checked against the demo played backward (RGB-D demos); where it '
               'finds none, and with motion, tracks that move and are not the agent\'s are kept '
               '(docs/benchmark_findings.md).', choices=POINT_SELECTIONS),
-    ParamSpec('departure_check', True, 'RGB-D demos: keep only the points whose surface the depth shows leaving their '
-              'first-frame pixel (something farther comes into view there), however their tracks moved; where '
-              'the rigid selection keeps nothing. A still background point that the tracker drags along never '
-              'passes (docs/benchmark_findings.md). Where fewer than 3 points pass, the motion selection is used '
-              'as it is.'),
+    ParamSpec('departure_check', False, 'RGB-D demos, where the rigid selection keeps nothing: keep only the moving '
+              'points whose surface the depth shows leaving their first-frame pixel (something farther comes into '
+              'view there), however their tracks moved, so that a still background point the tracker drags along '
+              'never passes; where fewer than 3 pass, the motion selection as it is. Its points lie on the moved '
+              'objects far more often, and rank worse end to end with the lk tracker, which cannot follow '
+              'them (docs/benchmark_findings.md), so it is off by default.'),
     ParamSpec('max_demo_points', 48, 'The rigid selection keeps at most this many points per object, spread '
               'over it (more cost more tracking per rollout frame).', low=3, high=10000),
     ParamSpec('rigid_filter', True, 'Keep the rollout\'s points to the motion of the demo object they lie on '

@@ -355,11 +355,14 @@ def test_departure_selection_keeps_the_object_and_not_the_dragged_table(masks):
     from p2r_ros.core.demo import select_seeds
 
     frames, (u0, v0, u1, v1) = _object_under_a_passing_arm(masks=masks)
-    sel = select_seeds(frames, scorer_config(point_selection='motion', grid_size=16))
+    sel = select_seeds(frames, scorer_config(point_selection='motion', grid_size=16, departure_check=True))
     kept = sel.seeds[sel.keep]
     on_square = (kept[:, 0] >= u0 - 0.5) & (kept[:, 0] < u1) & (kept[:, 1] >= v0 - 0.5) & (kept[:, 1] < v1)
     assert sel.counts.get('departure_selection') == 1, sel.counts
     assert len(kept) >= 10 and on_square.mean() >= 0.9, (len(kept), on_square.mean(), sel.counts)
+    # The square's points are one group, which the rollout's rigid filter keeps to one motion.
+    assert sel.counts['departure_groups'] == 1 and (sel.group[sel.keep] == 0).all()
     # Without depth the motion selection is used as it was.
     no_depth = [type(f)(rgb=f.rgb, stamp_ns=f.stamp_ns, agent_mask=f.agent_mask) for f in frames]
-    assert 'departure_selection' not in select_seeds(no_depth, scorer_config(point_selection='motion')).counts
+    assert 'departure_selection' not in select_seeds(no_depth, scorer_config(point_selection='motion',
+                                                                            departure_check=True)).counts

@@ -39,8 +39,8 @@ METHODS: dict[str, tuple[str, dict[str, Any], str]] = {
                    'that are not the agent\'s (the point selection before rigid)'),
     'p2r_3d_motion': ('p2r', {'point_dims': 'auto', 'point_selection': 'motion', 'departure_check': False}, 'P2R with '
                       '3-D points and the motion selection'),
-    'p2r_nodeparture': ('p2r', {'departure_check': False}, 'P2R without the departure check (where the rigid '
-                        'selection keeps nothing, the motion selection as it is)'),
+    'p2r_departure': ('p2r', {'departure_check': True}, 'P2R with the departure check (where the rigid selection '
+                      'keeps nothing, the moving points whose surface the depth shows leaving)'),
     'p2r_3d_nofilter': ('p2r', {'point_dims': 'auto', 'rigid_filter': False}, 'P2R with 3-D points, without the '
                         'rollout\'s rigid filter'),
     'p2r_ncc': ('p2r', {'matcher': 'ncc'}, 'P2R with the ncc matcher'),
