@@ -314,10 +314,10 @@ def _object_under_a_passing_arm(frames: int = 36, *, masks: bool = True):
 
     base, _ = _arm_over_a_table(frames)
     square = np.repeat(texture(20, 20, 7)[..., None], 3, axis=2)
-    table, _ = _arm_over_a_table(1)
+    table = base[0].rgb  # the arm enters from the right edge after the first frame
     out = []
     for t, f in enumerate(base):
-        rgb, depth = table[0].rgb.copy(), np.full((H, W), 1.0, np.float32)
+        rgb, depth = table.copy(), np.full((H, W), 1.0, np.float32)
         x = 20 + int(round(1.5 * max(0, t - 10)))
         rgb[60:80, x:x + 20], depth[60:80, x:x + 20] = square, 0.9
         arm = f.depth < 0.9  # the arm's columns

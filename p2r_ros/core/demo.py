@@ -136,7 +136,6 @@ def select_task_points(
     *,
     frames: Sequence[Frame] | None = None,
     departed: np.ndarray | None = None,
-    lost_test: bool = True,
 ) -> tuple[np.ndarray, dict[str, int]]:
     """Decide which demo tracks are task-relevant object points.
 
@@ -147,9 +146,8 @@ def select_task_points(
         departed: ``(N,) bool`` seeds whose surface was seen to leave (:func:`departed_at_seeds`), or None:
             where given, the others are stationary, whatever their tracks did. With it and agent masks, the
             agent is the masks' alone: the motion-onset heuristic would take an object that the agent
-            reaches early for the agent.
-        lost_test: drop tracks that are hidden for long or at the end (off where ``departed`` already
-            vouches for the point: an object the gripper holds is hidden at the end).
+            reaches early for the agent. With it, tracks that are hidden for long or at the end are not
+            dropped as lost: the departure vouches for them (an object the gripper holds is hidden at the end).
 
     Returns:
         ``(N,) bool`` keep flags, and counts of what was dropped and why.
@@ -169,7 +167,7 @@ def select_task_points(
     # The goal is the last frame: a point not seen near it is unreliable; so is one the tracker lost
     # for a while with no agent to explain it (occluded by the moving object, then re-found elsewhere).
     lost = np.zeros(N, bool)
-    if lost_test:
+    if departed is None:
         lost = (visible.mean(axis=0) < 0.5) | ~visible[-max(1, H // 5):].any(axis=0)
         unexplained = ~visible & ~near_agent if have_masks else ~visible
         lost |= _longest_run(unexplained) > max(3, H // 10)
@@ -349,8 +347,12 @@ def select_seeds(frames: Sequence[Frame], config: Any) -> SeedSelection:
         if sel.keep.any():
             return sel
         counts = {k: v for k, v in sel.counts.items() if k.startswith('rigid_')}
+        # Where it keeps nothing, its tracks are the seeds' own (the departure selection's too).
+        tracked = (sel.seeds, sel.tracks, sel.visible)
+    else:
+        tracked = None
     if depth and config.departure_check:
-        sel = _departed_selection(frames, config)
+        sel = _departed_selection(frames, config, tracked)
         if sel.keep.sum() >= MIN_DEPARTED_POINTS:
             sel.counts.update(counts)
             return sel
@@ -369,48 +371,45 @@ def select_seeds(frames: Sequence[Frame], config: Any) -> SeedSelection:
 MIN_DEPARTED_POINTS = 3
 
 
-def _departed_selection(frames: Sequence[Frame], config: Any) -> SeedSelection:
+def _departed_selection(frames: Sequence[Frame], config: Any,
+                        tracked: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> SeedSelection:
     """The moving points that are not the agent's, among the seeds whose surface the depth shows leaving
-    (:func:`departed_at_seeds`): the grid and dense seeds where the scene changed, tracked with the agent
-    hidden where masks are used. Tracks that the gripper hides at the end stay (the departure vouches
+    (:func:`departed_at_seeds`): the seeds of :func:`_tracked_seeds` (or ``tracked``, its result where the
+    rigid selection made it already). Tracks that the gripper hides at the end stay (the departure vouches
     for them). At most ``max_demo_points`` are kept, spread over the kept region."""
     h, w = frames[0].size
-    extra = dense_seeds(changed_region(frames, config), w / config.grid_size)
-    seeds = np.vstack([grid_points(h, w, config.grid_size), extra]).astype(np.float32)
+    seeds, tracks, visible = tracked if tracked is not None else _tracked_seeds(frames, config)
     departed = departed_at_seeds(frames, seeds, config)
-    tracks, visible = track_sequence(_demo_tracker(config), frames, seeds)
     keep, counts = select_task_points(tracks, visible, [f.agent_mask for f in frames], config, frames=frames,
-                                      departed=departed, lost_test=False)
+                                      departed=departed)
     idx = np.flatnonzero(keep)
     if len(idx) > config.max_demo_points:
         keep[np.setdiff1d(idx, idx[_spread(seeds[idx], config.max_demo_points)])] = False
     group = np.full(len(seeds), -1)
     group[keep] = _clusters(seeds[keep], 2.0 * w / config.grid_size)
-    counts.update({'dense_seeds': int(len(extra)), 'departed': int(departed.sum()), 'kept': int(keep.sum()),
+    counts.update({'dense_seeds': int(len(seeds) - config.grid_size ** 2), 'departed': int(departed.sum()),
+                   'kept': int(keep.sum()),
                    'departure_selection': 1, 'departure_groups': int(group.max() + 1)})
     return SeedSelection(seeds, tracks, visible, keep, counts, group=group)
 
 
 def _clusters(points: np.ndarray, link: float) -> np.ndarray:
     """``(n,) int``: the groups of ``points`` that chains of steps of at most ``link`` px join (0, 1, ...)."""
-    n = len(points)
-    label = np.full(n, -1)
-    if n == 0:
-        return label
-    near = np.linalg.norm(points[:, None] - points[None], axis=2) <= link
-    g = 0
-    for i in range(n):
-        if label[i] >= 0:
-            continue
-        stack = [i]
-        label[i] = g
-        while stack:
-            j = stack.pop()
-            for k in np.flatnonzero(near[j] & (label < 0)):
-                label[k] = g
-                stack.append(k)
-        g += 1
-    return label
+    from scipy.sparse.csgraph import connected_components
+
+    if len(points) == 0:
+        return np.full(0, -1)
+    return connected_components(np.linalg.norm(points[:, None] - points[None], axis=2) <= link, directed=False)[1]
+
+
+def _tracked_seeds(frames: Sequence[Frame], config: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The grid's seeds, then dense seeds where the scene changed (:func:`changed_region`), and their tracks and
+    visibility by the demo's tracker (the agent hidden where masks are used)."""
+    h, w = frames[0].size
+    extra = dense_seeds(changed_region(frames, config), w / config.grid_size)
+    seeds = np.vstack([grid_points(h, w, config.grid_size), extra]).astype(np.float32)
+    tracks, visible = track_sequence(_demo_tracker(config), frames, seeds)
+    return seeds, tracks, visible
 
 
 def _find_objects(frames: Sequence[Frame], config: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, Any, dict[str, int]]:
@@ -418,10 +417,7 @@ def _find_objects(frames: Sequence[Frame], config: Any) -> tuple[np.ndarray, np.
     visibility, the rigid objects among them (:func:`p2r_ros.core.objects.find_objects`) and counts."""
     from p2r_ros.core.objects import find_objects
 
-    h, w = frames[0].size
-    extra = dense_seeds(changed_region(frames, config), w / config.grid_size)
-    seeds = np.vstack([grid_points(h, w, config.grid_size), extra]).astype(np.float32)
-    tracks, visible = track_sequence(_demo_tracker(config), frames, seeds)
+    seeds, tracks, visible = _tracked_seeds(frames, config)
     masks = [f.agent_mask for f in frames]
     have_masks = _uses_masks(masks, config)
     # A second set of tracks, hidden only where the agent covers the point itself: next to the gripper
@@ -434,7 +430,8 @@ def _find_objects(frames: Sequence[Frame], config: Any) -> tuple[np.ndarray, np.
     else:
         agent = _moves_early(np.linalg.norm(tracks - tracks[0:1], axis=2), config)
     objects = find_objects(frames, seeds, tracks, visible, agent, config, proposals=proposals)
-    counts = {'seeded': int(len(seeds)), 'dense_seeds': int(len(extra)), 'dropped_agent': int(agent.sum()),
+    counts = {'seeded': int(len(seeds)), 'dense_seeds': int(len(seeds) - config.grid_size ** 2),
+              'dropped_agent': int(agent.sum()),
               **{f'rigid_{k}': v for k, v in objects.counts.items()}, 'agent_from_masks': int(have_masks)}
     return seeds, tracks, visible, objects, counts
 
