@@ -8,6 +8,7 @@
     # --- reward pipeline (also read by p2r-rescore / p2r-demo --config)
     grid_size: 32
     tracker: "lk"
+    object_tracker: "none"
     matcher: "sift"
     cross_view_matcher: "descriptors"
     view_warp: "auto"

@@ -30,6 +30,7 @@ TRACKERS = tracker_names()
 MATCHERS = matcher_names()
 REWARDS = tuple(REWARD_CLASSES)
 POINT_SELECTIONS = ('rigid', 'motion')
+OBJECT_TRACKERS = ('none', 'icp')
 #: The live node's transports per stream (image_transport's names; its subtopic is the name after the topic).
 COLOR_TRANSPORTS = ('raw', 'compressed')
 DEPTH_TRANSPORTS = ('raw', 'compressedDepth')
@@ -101,6 +102,11 @@ SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec('grid_size', 32, 'Seeds an N x N grid of points on the first demo frame (the paper uses 20; 32 '
               'measured better at 128x128, docs/benchmarks.md).', low=2, high=100),
     ParamSpec('tracker', 'lk', 'Point tracker backend.', choices=TRACKERS),
+    ParamSpec('object_tracker', 'none', 'RGB-D frames: icp tracks the points of each demo object (the rigid and the '
+              'departure selections group them) as one rigid body, fitted to the depth image by point-to-plane ICP '
+              '(p2r_ros.core.objtrack), in the demo and in the rollouts (which then read their depth, also for 2-D '
+              'points); other points, and frames without depth, stay with the tracker. none: the tracker '
+              'alone (docs/benchmark_findings.md).', choices=OBJECT_TRACKERS),
     ParamSpec('matcher', 'sift', 'Demo-to-rollout correspondence backend (sift measured best across the '
               'appearance gap, docs/benchmark_findings.md).', choices=MATCHERS),
     ParamSpec('cross_view_matcher', 'descriptors', 'The matcher where the demo\'s camera is not the rollout\'s and '

@@ -68,3 +68,63 @@ def episode(start: tuple[float, float], end: tuple[float, float], n: int = 20, *
         frames.append(render(xy, agent_x, stamp_ns=t * 100_000_000, **kw))
         truth.append(xy)
     return frames, np.array(truth)
+
+
+# A textureless door on a hinge: the case a point tracker cannot follow (docs/benchmark_findings.md).
+DOOR_HINGE = np.array([0.12, 0.0, 0.9])  # camera frame, metres; the hinge is vertical (along y)
+DOOR_WIDTH, DOOR_HALF_HEIGHT = 0.22, 0.14
+DOOR_WALL_Z = 1.1  # the textured wall behind it
+
+
+def _door_axis(theta: float) -> tuple[np.ndarray, np.ndarray]:
+    """The door's unit direction from the hinge to its free edge, and its normal (towards the camera)."""
+    d = np.array([-np.cos(theta), 0.0, -np.sin(theta)])
+    n = np.cross(d, [0.0, 1.0, 0.0])
+    return d, (n if n[2] < 0 else -n)
+
+
+def door_frame(theta: float, *, bar_x: float | None = None, stamp_ns: int = 0,
+               mask: bool = False) -> tuple[Frame, np.ndarray]:
+    """The door opened by ``theta`` rad towards the camera, an untextured grey lit by its angle, before a
+    textured wall; a textured bar 0.5 m from the camera, 12 px wide, with its left edge at ``bar_x`` px (the
+    agent; its mask with ``mask``, as a simulated demo has it). Returns the frame and the door's ``(H, W, 2)`` surface coordinates (s along
+    the door, y up it; NaN off the door)."""
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
+    d, n = _door_axis(theta)
+    lam = (n @ DOOR_HINGE) / (rays @ n)
+    p = rays * lam[..., None]
+    s, y = (p - DOOR_HINGE) @ d, p[..., 1]
+    on = (lam > 0) & (s >= 0) & (s <= DOOR_WIDTH) & (np.abs(y) <= DOOR_HALF_HEIGHT) & (p[..., 2] < DOOR_WALL_Z)
+    wall = np.repeat(texture(H, W, 5, blur=1.5)[..., None], 3, axis=2).astype(np.float32)
+    shade = 60.0 + 120.0 * abs(n[2])
+    rgb = np.where(on[..., None], shade, wall)
+    depth = np.where(on, p[..., 2], DOOR_WALL_Z).astype(np.float32)
+    agent = np.zeros((H, W), bool)
+    if bar_x is not None:
+        cols = slice(max(0, int(round(bar_x))), max(0, min(W, int(round(bar_x)) + 12)))
+        rgb[:, cols] = np.repeat(texture(H, 12, 9)[..., None], 3, axis=2)[:, : rgb[:, cols].shape[1]]
+        depth[:, cols] = 0.5
+        agent[:, cols] = True
+    coords = np.where(on[..., None], np.stack([s, y], axis=-1), np.nan)
+    return Frame(rgb=rgb.astype(np.uint8), depth=depth, K=K.copy(), stamp_ns=stamp_ns,
+                 agent_mask=agent if mask else None), coords
+
+
+def door_pixels(theta: float, coords: np.ndarray) -> np.ndarray:
+    """``(n, 2)`` pixels of door surface points ``(s, y)`` with the door opened by ``theta``."""
+    d, _ = _door_axis(theta)
+    X = DOOR_HINGE + coords[:, :1] * d + coords[:, 1:2] * np.array([0.0, 1.0, 0.0])
+    return np.stack([K[0, 0] * X[:, 0] / X[:, 2] + K[0, 2], K[1, 1] * X[:, 1] / X[:, 2] + K[1, 2]], axis=1)
+
+
+def door_episode(final_theta: float, n: int = 30, *, bar: bool = True,
+                 mask: bool = False) -> tuple[list[Frame], np.ndarray]:
+    """The door opening from 0 to ``final_theta`` between frames 8 and 22, while the bar sweeps across it over
+    frames 2 to 12 (``bar``). Returns the frames and each frame's angle."""
+    thetas = final_theta * np.clip((np.arange(n) - 8) / 14.0, 0.0, 1.0)
+    frames = []
+    for t, th in enumerate(thetas):
+        bar_x = 20 + 8.0 * (t - 2) if bar and 2 <= t <= 12 else None
+        frames.append(door_frame(float(th), bar_x=bar_x, stamp_ns=t * 50_000_000, mask=mask)[0])
+    return frames, thetas

@@ -41,6 +41,10 @@ METHODS: dict[str, tuple[str, dict[str, Any], str]] = {
                       '3-D points and the motion selection'),
     'p2r_departure': ('p2r', {'departure_check': True}, 'P2R with the departure check (where the rigid selection '
                       'keeps nothing, the moving points whose surface the depth shows leaving)'),
+    'p2r_icp': ('p2r', {'object_tracker': 'icp'}, 'P2R with each demo object\'s points tracked as one rigid body '
+                'in the depth (object_tracker icp), in the demo and the rollouts'),
+    'p2r_departure_icp': ('p2r', {'departure_check': True, 'object_tracker': 'icp'}, 'P2R with the departure check '
+                          'and object_tracker icp'),
     'p2r_3d_nofilter': ('p2r', {'point_dims': 'auto', 'rigid_filter': False}, 'P2R with 3-D points, without the '
                         'rollout\'s rigid filter'),
     'p2r_ncc': ('p2r', {'matcher': 'ncc'}, 'P2R with the ncc matcher'),

@@ -20,6 +20,7 @@ import numpy as np
 from p2r_ros import __version__
 from p2r_ros.config import config_to_dict
 from p2r_ros.core.geometry import fill_nan_over_time, lift_points, valid_depth_fraction
+from p2r_ros.core.objtrack import object_tracker
 from p2r_ros.core.track import dilate_mask, make_tracker, mask_at, sample_image, to_gray, track_sequence
 from p2r_ros.core.types import DemoTracks, Frame
 from p2r_ros.errors import DemoError, InputError
@@ -345,7 +346,7 @@ def select_seeds(frames: Sequence[Frame], config: Any) -> SeedSelection:
     if config.point_selection == 'rigid' and depth:
         sel = _rigid_selection(frames, config)
         if sel.keep.any():
-            return sel
+            return _objects_tracked(frames, sel, config)
         counts = {k: v for k, v in sel.counts.items() if k.startswith('rigid_')}
         # Where it keeps nothing, its tracks are the seeds' own (the departure selection's too).
         tracked = (sel.seeds, sel.tracks, sel.visible)
@@ -355,7 +356,7 @@ def select_seeds(frames: Sequence[Frame], config: Any) -> SeedSelection:
         sel = _departed_selection(frames, config, tracked)
         if sel.keep.sum() >= MIN_DEPARTED_POINTS:
             sel.counts.update(counts)
-            return sel
+            return _objects_tracked(frames, sel, config)
         counts['departed_kept'] = int(sel.keep.sum())
     h, w = frames[0].size
     seeds = grid_points(h, w, config.grid_size)
@@ -365,6 +366,27 @@ def select_seeds(frames: Sequence[Frame], config: Any) -> SeedSelection:
         motion_counts['fallback_motion'] = 1
         motion_counts.update(counts)
     return SeedSelection(seeds, tracks, visible, keep, motion_counts)
+
+
+def _objects_tracked(frames: Sequence[Frame], sel: SeedSelection, config: Any) -> SeedSelection:
+    """``sel`` with its kept points' tracks, visibility and 3-D tracks from their objects' rigid motions in the
+    depth (:class:`p2r_ros.core.objtrack.ObjectTracker`) where ``object_tracker`` is ``icp``; else ``sel``."""
+    if config.object_tracker != 'icp' or sel.group is None:
+        return sel
+    idx = np.flatnonzero(sel.keep & (sel.group >= 0))
+    if not len(idx):
+        return sel
+    tracker = object_tracker(_demo_tracker(config), sel.group[idx], frames[0].size[1], config,
+                             use_agent_mask=bool(config.use_agent_mask))
+    tracks, visible, tracks_3d = track_sequence(tracker, frames, sel.seeds[idx], with_3d=True)
+    sel.tracks = sel.tracks.copy()
+    sel.visible = sel.visible.copy()
+    sel.tracks[:, idx], sel.visible[:, idx] = tracks, visible
+    if sel.tracks_3d is not None:
+        sel.tracks_3d = sel.tracks_3d.copy()
+        sel.tracks_3d[:, idx] = np.where(np.isfinite(tracks_3d), tracks_3d, sel.tracks_3d[:, idx])
+    sel.counts['object_tracked'] = int(len(idx))
+    return sel
 
 
 #: The departure selection is used when it keeps at least this many points.

@@ -19,6 +19,7 @@ import numpy as np
 
 from p2r_ros.core.align import Alignment, fit_alignment, resolve_alignment
 from p2r_ros.core.geometry import lift_points, project_points, valid_depth_fraction
+from p2r_ros.core.objtrack import object_tracker
 from p2r_ros.core.rigid import RigidFilter
 from p2r_ros.core.match import MatchResult, PointMatcher, make_matcher
 from p2r_ros.core.reward import RunningSum, make_reward
@@ -262,7 +263,13 @@ class EpisodeScorer:
         used = alignment.inliers.copy()
         if used.sum() < min(3, len(used)):
             used = np.isfinite(x0).all(axis=1)
-        tracker = self._tracker_given if self._tracker_given is not None else make_tracker(self.config)
+        tracker = self._tracker_given
+        if tracker is None:
+            tracker = make_tracker(self.config)
+            if demo.groups is not None and frame.has_3d:
+                # object_tracker icp: the matched points of each demo object (the alignment's inliers) move as one.
+                tracker = object_tracker(tracker, np.where(used, demo.groups, -1), w, self.config,
+                                         use_agent_mask=bool(self.config.agent_occlusion))
         tracker.start(frame, matched)
         self._tracker = tracker
         self._filter = None
@@ -321,6 +328,9 @@ class EpisodeScorer:
             # A point in a depth hole keeps its last valid 3-D position.
             x = lift_points(frame.depth, frame.K, step.points, min_depth=self.config.min_depth_m,
                             max_depth=self.config.max_depth_m, hold=self._prev_3d)
+            on_objects = getattr(self._tracker, 'points_3d', None)
+            if on_objects is not None:
+                x = np.where(np.isfinite(on_objects), on_objects, x)  # where its object's fit puts the point
         else:
             x = step.points.astype(np.float64)
         if self._filter is not None:

@@ -420,27 +420,41 @@ def make_tracker(config: Any) -> PointTracker:
 
 
 def track_sequence(
-    tracker: PointTracker, frames: list[Frame], points: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
+    tracker: PointTracker, frames: list[Frame], points: np.ndarray, *, with_3d: bool = False
+) -> tuple[np.ndarray, ...]:
     """Track ``points`` from ``frames[0]`` through all frames.
 
     Returns:
-        ``(T, n, 2) float32`` pixels and ``(T, n) bool`` visibility (frame 0 is the seed, visible).
+        ``(T, n, 2) float32`` pixels and ``(T, n) bool`` visibility (frame 0 is the seed, visible); with
+        ``with_3d``, also ``(T, n, 3)`` camera-frame metres where the tracker reports them (``points_3d``: an
+        :class:`~p2r_ros.core.objtrack.ObjectTracker`'s objects), NaN elsewhere.
     """
     pts = np.asarray(points, dtype=np.float32)
     tracker.start(frames[0], pts)
     out = [pts.copy()]
     vis = [np.ones(len(pts), dtype=bool)]
+    out_3d = [_points_3d(tracker, len(pts))] if with_3d else []
     if frames[0].agent_mask is not None:
         vis[0] = ~mask_at(frames[0].agent_mask, pts)
     for frame in frames[1:]:
         step = tracker.step(frame)
         out.append(step.points)
         vis.append(step.visible)
+        if with_3d:
+            out_3d.append(_points_3d(tracker, len(pts)))
     flush = getattr(tracker, 'flush', None)
     if callable(flush):
         final = flush()
         if final is not None:
             out_arr, vis_arr = final
+            if with_3d:
+                return out_arr, vis_arr, np.full(out_arr.shape[:2] + (3,), np.nan)
             return out_arr, vis_arr
+    if with_3d:
+        return np.stack(out), np.stack(vis), np.stack(out_3d)
     return np.stack(out), np.stack(vis)
+
+
+def _points_3d(tracker: PointTracker, n: int) -> np.ndarray:
+    p = getattr(tracker, 'points_3d', None)
+    return np.full((n, 3), np.nan) if p is None else np.asarray(p, np.float64).copy()

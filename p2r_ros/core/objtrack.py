@@ -1,0 +1,329 @@
+"""Rigid objects tracked as wholes in the depth image: projective point-to-plane ICP, one object at a time.
+
+A point tracker follows each point's texture, and so it fails where P2R needs it most: on a textureless face
+(a door's), and where the arm covers the object (it drags the point onto the arm). The demo's selection already
+knows which points lie on one rigid object (their group), and an RGB-D camera sees that object's surface
+whatever its texture. :class:`ObjectTracker` therefore tracks each group as one rigid body: the object's
+surface near its points in the first frame is the model, and each new frame's depth image is fitted to it by
+point-to-plane ICP with projective association (each model point is compared with the surface the camera sees
+where the model point projects, as in KinectFusion). The group's points follow that motion; a point is hidden
+where the camera sees something nearer than it (the arm in front) or where its surface faces away.
+
+- Association: a model point and the observed surface at its pixel pair up where their depths agree within a
+  tolerance that shrinks from :data:`COARSE_TOLERANCE_M` to :data:`FINE_TOLERANCE_M` over the iterations
+  (coarse to fine, for motions of a few centimetres between frames), and their normals agree.
+- Three starts each frame: the previous pose, the previous pose moved on by the last frame's motion, and the
+  step that the inner tracker's visible points show (their median); the fit that explains more of the
+  model (pairs, less the model points the camera sees through) is kept.
+- Damping keeps the directions the surface does not constrain (a plane sliding in itself) where they were.
+- Frames without depth, and fits with too few pairs, hold the object where it was.
+
+Points without a group (``-1``) are left to the inner tracker. The agent mask, where a frame has one and the
+inner tracker uses it, keeps the agent's pixels out of the fit. Measured against the simulator's truth in
+docs/benchmark_findings.md.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import cv2
+import numpy as np
+
+from p2r_ros.core.geometry import lift_points, project_points, sample_depth
+from p2r_ros.core.track import PointTracker, TrackStep
+from p2r_ros.core.types import Frame
+from p2r_ros.errors import InputError
+
+#: Pairs are first taken within this depth difference (m), ...
+COARSE_TOLERANCE_M = 0.10
+#: ... and at the last iteration within this (m). A point seen this much nearer than its object is covered.
+FINE_TOLERANCE_M = 0.02
+#: Gauss-Newton iterations per start.
+ITERATIONS = 12
+#: A pair's surface normals agree to at least this cosine.
+MIN_NORMAL_COSINE = 0.7
+#: Fewer pairs than this: the fit fails and the object holds its pose.
+MIN_PAIRS = 10
+#: Levenberg-Marquardt damping, a share of the normal equations' mean diagonal ...
+DAMPING = 0.01
+#: ... never below this share of the first fit's (an object seen at a grazing angle moves no easier).
+DAMPING_FLOOR = 0.3
+#: At most this many model points per object (a regular subsample of the surface near its points).
+MAX_MODEL_POINTS = 2000
+#: The model is the surface within this many seed-grid steps of the object's points.
+RADIUS_STEPS = 1.0
+#: A first rotation step larger than this (rad) is a diverged fit.
+MAX_ROTATION_STEP = 0.5
+
+
+def point_map(depth: np.ndarray, K: np.ndarray, box: tuple[int, int, int, int], *, min_depth: float,
+              max_depth: float, hide: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """3-D points and unit normals (camera frame, normals towards the camera) of the pixels of ``box``
+    ``(x0, y0, x1, y1)``: ``(h, w, 3)`` each, NaN where the depth is invalid, hidden, or at a depth edge."""
+    x0, y0, x1, y1 = box
+    z = np.asarray(depth[y0:y1, x0:x1], np.float64).copy()
+    z[~(np.isfinite(z) & (z >= min_depth) & (z <= max_depth) & (z > 0))] = np.nan
+    if hide is not None:
+        z[hide[y0:y1, x0:x1]] = np.nan
+    u, v = np.meshgrid(np.arange(x0, x1, dtype=np.float64), np.arange(y0, y1, dtype=np.float64))
+    P = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=-1)
+    dx = np.full_like(P, np.nan)
+    dy = np.full_like(P, np.nan)
+    dx[:, 1:-1] = P[:, 2:] - P[:, :-2]
+    dy[1:-1] = P[2:] - P[:-2]
+    N = np.cross(dx, dy)
+    with np.errstate(invalid='ignore', divide='ignore'):
+        N /= np.linalg.norm(N, axis=-1, keepdims=True)
+        N[(N * P).sum(-1) > 0] *= -1  # towards the camera
+    return P, N
+
+
+def region_near(points: np.ndarray, depth: np.ndarray, radius: int, *, tolerance: float, min_depth: float,
+                max_depth: float) -> np.ndarray:
+    """``(H, W) bool``: the pixels within ``radius`` of a point whose depth is within ``tolerance`` of that
+    point's (the point's own surface, not what lies behind its edge)."""
+    h, w = depth.shape[:2]
+    out = np.zeros((h, w), bool)
+    zs = sample_depth(depth, points, min_depth=min_depth, max_depth=max_depth)
+    for (u, v), zp in zip(np.asarray(points, np.float64), zs):
+        if not np.isfinite(zp):
+            continue
+        x0, x1 = max(0, int(u) - radius), min(w, int(u) + radius + 1)
+        y0, y1 = max(0, int(v) - radius), min(h, int(v) + radius + 1)
+        if x0 >= x1 or y0 >= y1:
+            continue
+        yy, xx = np.mgrid[y0:y1, x0:x1]
+        z = depth[y0:y1, x0:x1]
+        with np.errstate(invalid='ignore'):
+            near = ((xx - u) ** 2 + (yy - v) ** 2 <= radius ** 2) & (np.abs(z - zp) <= tolerance)
+        out[y0:y1, x0:x1] |= near
+    return out
+
+
+class _Object:
+    """One rigid object's model (surface points and normals in the first frame) and pose."""
+
+    def __init__(self, X0: np.ndarray, N0: np.ndarray, queries: np.ndarray, query_normals: np.ndarray) -> None:
+        self.X0, self.N0 = X0, N0
+        self.queries, self.query_normals = queries, query_normals
+        self.R, self.t = np.eye(3), np.zeros(3)
+        self.velocity: tuple[np.ndarray, np.ndarray] | None = None
+        self.ref_trace: float | None = None
+
+
+class ObjectTracker:
+    """Tracks each group of points as one rigid object by ICP on the depth image; other points by ``inner``.
+
+    Args:
+        inner: the point tracker for the points without a group, and for every point in frames without depth.
+        groups: ``(n,) int`` the object of each point given to :meth:`start` (-1: none).
+        radius_px: the model is the object's surface within this of its points in the first frame.
+        min_depth, max_depth: valid depth range (m).
+        use_agent_mask: keep the pixels of a frame's agent mask out of the fit.
+    """
+
+    latency_frames = 0
+
+    def __init__(self, inner: PointTracker, groups: np.ndarray, *, radius_px: int, min_depth: float,
+                 max_depth: float, use_agent_mask: bool = True) -> None:
+        self.inner = inner
+        self.name = f'{inner.name}+objects'
+        self.groups = np.asarray(groups, int)
+        self.radius = max(1, int(radius_px))
+        self.depth_range = (float(min_depth), float(max_depth))
+        self.use_agent_mask = bool(use_agent_mask)
+        self._objects: dict[int, _Object] = {}
+        self._members: dict[int, np.ndarray] = {}
+        self._K: np.ndarray | None = None
+        self._points: np.ndarray | None = None
+        #: ``(n, 3)`` camera-frame metres of the grouped points in the last frame (NaN for the others).
+        self.points_3d: np.ndarray | None = None
+
+    def _hide(self, frame: Frame) -> np.ndarray | None:
+        return frame.agent_mask.astype(bool) if self.use_agent_mask and frame.agent_mask is not None else None
+
+    def start(self, frame: Frame, points: np.ndarray) -> None:
+        pts = np.asarray(points, np.float32).reshape(-1, 2)
+        if len(pts) != len(self.groups):
+            msg = f'ObjectTracker: {len(pts)} points but {len(self.groups)} group labels; give one label a point'
+            raise InputError(msg)
+        self.inner.start(frame, pts)
+        self._points = pts.copy()
+        self._objects, self._members = {}, {}
+        self.points_3d = np.full((len(pts), 3), np.nan)
+        if not frame.has_3d:
+            return
+        K = np.asarray(frame.K, np.float64)
+        self._K = K
+        h, w = frame.size
+        lo, hi = self.depth_range
+        P, N = point_map(frame.depth, K, (0, 0, w, h), min_depth=lo, max_depth=hi, hide=self._hide(frame))
+        for g in np.unique(self.groups[self.groups >= 0]):
+            members = np.flatnonzero(self.groups == g)
+            region = region_near(pts[members], frame.depth, self.radius, tolerance=3 * FINE_TOLERANCE_M,
+                                 min_depth=lo, max_depth=hi)
+            ok = region & np.isfinite(P).all(-1) & np.isfinite(N).all(-1)
+            X0, N0 = P[ok], N[ok]
+            if len(X0) < MIN_PAIRS:
+                continue
+            if len(X0) > MAX_MODEL_POINTS:
+                pick = np.linspace(0, len(X0) - 1, MAX_MODEL_POINTS).astype(int)
+                X0, N0 = X0[pick], N0[pick]
+            ui = np.clip(np.rint(pts[members, 0]).astype(int), 0, w - 1)
+            vi = np.clip(np.rint(pts[members, 1]).astype(int), 0, h - 1)
+            q = lift_points(frame.depth, K, pts[members], min_depth=lo, max_depth=hi)
+            qn = N[vi, ui]
+            self._objects[int(g)] = _Object(X0, N0, q, qn)
+            self._members[int(g)] = members
+            self.points_3d[members] = q
+
+    def correct(self, which: np.ndarray, points: np.ndarray) -> None:
+        """Move points ``which`` to ``points`` for the inner tracker (an object's points follow its pose)."""
+        correct = getattr(self.inner, 'correct', None)
+        if correct is not None:
+            correct(which, points)
+
+    def step(self, frame: Frame) -> TrackStep:
+        if self._points is None:
+            msg = 'tracker stepped before start(); call start(first_frame, points) first'
+            raise InputError(msg)
+        s = self.inner.step(frame)
+        points, visible = s.points.copy(), s.visible.copy()
+        if not self._objects or not frame.has_3d or self._K is None:
+            for g, members in self._members.items():  # no depth: the objects hold where they were
+                points[members], visible[members] = self._points[members], False
+            self._points = points
+            return TrackStep(points, visible)
+        h, w = frame.size
+        hide = self._hide(frame)
+        for g, obj in self._objects.items():
+            members = self._members[g]
+            self._fit(obj, frame, hide, w, h, self._inner_motion(obj, frame, s.points[members], s.visible[members]))
+            X = obj.queries @ obj.R.T + obj.t
+            uv = project_points(X, self._K)
+            ok = np.isfinite(uv).all(axis=1)
+            points[members] = np.where(ok[:, None], uv, self._points[members])
+            visible[members] = self._seen(frame, X, uv, obj.query_normals @ obj.R.T) & ok
+            self.points_3d[members] = X
+        np.clip(points[:, 0], 0, w - 1, out=points[:, 0])
+        np.clip(points[:, 1], 0, h - 1, out=points[:, 1])
+        self._points = points.astype(np.float32)
+        return TrackStep(self._points.copy(), visible)
+
+    def _seen(self, frame: Frame, X: np.ndarray, uv: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        """Visible: in the image, facing the camera, and nothing seen nearer than the point."""
+        h, w = frame.size
+        with np.errstate(invalid='ignore'):
+            inside = np.isfinite(uv).all(axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) \
+                & (uv[:, 1] <= h - 1)
+        ui = np.clip(np.rint(np.nan_to_num(uv[:, 0])).astype(int), 0, w - 1)
+        vi = np.clip(np.rint(np.nan_to_num(uv[:, 1])).astype(int), 0, h - 1)
+        z = np.asarray(frame.depth, np.float64)[vi, ui]
+        with np.errstate(invalid='ignore'):
+            covered = np.isfinite(z) & (z > 0) & (z < X[:, 2] - FINE_TOLERANCE_M)
+            facing = ~((normals * X).sum(axis=1) > 0)  # NaN normals (a depth edge) count as facing
+        hide = self._hide(frame)
+        on_agent = hide[vi, ui] if hide is not None else np.zeros(len(X), bool)
+        return inside & ~covered & facing & ~on_agent
+
+    def _inner_motion(self, obj: _Object, frame: Frame, points: np.ndarray,
+                      visible: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """The pose moved by the median step that the inner tracker's visible points show from it, or None
+        (a translation: a few points on a handle lie on a line, which leaves a rotation about it free)."""
+        lo, hi = self.depth_range
+        X = lift_points(frame.depth, self._K, points, min_depth=lo, max_depth=hi)
+        ok = visible & np.isfinite(X).all(axis=1) & np.isfinite(obj.queries).all(axis=1)
+        if ok.sum() < 3:
+            return None
+        step = np.median(X[ok] - (obj.queries[ok] @ obj.R.T + obj.t), axis=0)
+        return obj.R, obj.t + step
+
+    def _fit(self, obj: _Object, frame: Frame, hide: np.ndarray | None, w: int, h: int,
+             inner: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        K = self._K
+        R0, t0 = obj.R, obj.t
+        starts = [(R0, t0)]
+        if obj.velocity is not None:
+            dR, dt = obj.velocity
+            starts.append((dR @ R0, dR @ t0 + dt))
+        if inner is not None:
+            starts.append(inner)
+        # The depth is read only around where the object can be: its model's projection at either start, grown.
+        uv = np.vstack([project_points(obj.X0 @ R.T + t, K) for R, t in starts])
+        uv = uv[np.isfinite(uv).all(axis=1)]
+        if len(uv) == 0:
+            obj.velocity = None
+            return
+        margin = 0.5 * float(max(np.ptp(uv[:, 0]), np.ptp(uv[:, 1]))) + 4
+        box = (int(max(0, uv[:, 0].min() - margin)), int(max(0, uv[:, 1].min() - margin)),
+               int(min(w, uv[:, 0].max() + margin + 1)), int(min(h, uv[:, 1].max() + margin + 1)))
+        if box[2] - box[0] < 3 or box[3] - box[1] < 3:
+            obj.velocity = None
+            return
+        lo, hi = self.depth_range
+        P, N = point_map(frame.depth, K, box, min_depth=lo, max_depth=hi, hide=hide)
+        fits = [self._icp(obj, P, N, box, R, t) for R, t in starts]
+        R, t, score = max(fits, key=lambda f: f[2])
+        if score is None or not np.isfinite(score):
+            obj.velocity = None
+            return
+        dR = R @ R0.T
+        obj.velocity = (dR, t - dR @ t0)
+        obj.R, obj.t = R, t
+
+    def _icp(self, obj: _Object, P: np.ndarray, N: np.ndarray, box: tuple[int, int, int, int], R: np.ndarray,
+             t: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        """One coarse-to-fine point-to-plane fit from ``(R, t)``: the pose and its score (-inf where it failed)."""
+        K = self._K
+        x0, y0 = box[0], box[1]
+        bh, bw = P.shape[:2]
+        tolerances = np.geomspace(COARSE_TOLERANCE_M, FINE_TOLERANCE_M, ITERATIONS)
+        for it in range(ITERATIONS + 1):
+            tol = tolerances[min(it, ITERATIONS - 1)]
+            Xp = obj.X0 @ R.T + t
+            Np = obj.N0 @ R.T
+            uv = project_points(Xp, K)
+            fin = np.isfinite(uv).all(axis=1)
+            ui = np.rint(np.nan_to_num(uv[:, 0], nan=-1.0)).astype(int) - x0
+            vi = np.rint(np.nan_to_num(uv[:, 1], nan=-1.0)).astype(int) - y0
+            fin &= (ui >= 0) & (ui < bw) & (vi >= 0) & (vi < bh)
+            ui, vi = np.clip(ui, 0, bw - 1), np.clip(vi, 0, bh - 1)
+            Y, n = P[vi, ui], N[vi, ui]
+            fin &= np.isfinite(Y).all(axis=1) & np.isfinite(n).all(axis=1)
+            with np.errstate(invalid='ignore'):
+                dz = Y[:, 2] - Xp[:, 2]
+                pair = fin & (np.abs(dz) < tol) & ((n * Np).sum(axis=1) > MIN_NORMAL_COSINE)
+                if it == ITERATIONS:
+                    # The model points where the camera sees through them (something farther) count against.
+                    through = fin & ((Np * Xp).sum(axis=1) < 0) & (dz > tol)
+                    return R, t, float(pair.sum() - through.sum())
+            if pair.sum() < MIN_PAIRS:
+                return R, t, -np.inf
+            Xo, no = Xp[pair], n[pair]
+            r = ((Xo - Y[pair]) * no).sum(axis=1)
+            J = np.concatenate([np.cross(Xo, no), no], axis=1)
+            wgt = 1.0 / np.maximum(1.0, np.abs(r) / (tol / 4))  # Huber
+            A = J.T @ (J * wgt[:, None])
+            b = J.T @ (wgt * r)
+            tr = float(np.trace(A))
+            if obj.ref_trace is None:
+                obj.ref_trace = tr
+            A += (DAMPING * max(tr, DAMPING_FLOOR * obj.ref_trace) / 6 + 1e-12) * np.eye(6)
+            xi = -np.linalg.solve(A, b)
+            if not np.isfinite(xi).all() or np.linalg.norm(xi[:3]) > MAX_ROTATION_STEP:
+                return R, t, -np.inf
+            dR = cv2.Rodrigues(xi[:3].reshape(3, 1))[0]
+            R, t = dR @ R, dR @ t + xi[3:]
+        return R, t, -np.inf  # not reached
+
+
+def object_tracker(inner: PointTracker, groups: np.ndarray | None, frame_width: int, config: Any, *,
+                   use_agent_mask: bool) -> PointTracker:
+    """``inner`` wrapped in an :class:`ObjectTracker` where ``config.object_tracker`` is ``icp`` and some points
+    have a group; else ``inner`` itself. The model's radius is :data:`RADIUS_STEPS` of the seed grid's step."""
+    if getattr(config, 'object_tracker', 'none') != 'icp' or groups is None or not (np.asarray(groups) >= 0).any():
+        return inner
+    radius = int(np.ceil(RADIUS_STEPS * frame_width / config.grid_size))
+    return ObjectTracker(inner, groups, radius_px=radius, min_depth=config.min_depth_m, max_depth=config.max_depth_m,
+                         use_agent_mask=use_agent_mask)

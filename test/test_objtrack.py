@@ -1,0 +1,122 @@
+"""Rigid objects tracked as wholes in the depth (p2r_ros.core.objtrack), on a synthetic textureless door."""
+
+from __future__ import annotations
+
+import numpy as np
+from synthetic import door_episode, door_frame, door_pixels
+
+from p2r_ros.config import scorer_config
+from p2r_ros.core.objtrack import ObjectTracker, object_tracker
+from p2r_ros.core.track import make_tracker, track_sequence
+
+
+def _door_points(step: int = 6):
+    """Grid points on the closed door, and their door coordinates."""
+    _, coords = door_frame(0.0)
+    v, u = np.mgrid[3:coords.shape[0]:step, 3:coords.shape[1]:step]
+    c = coords[v, u]
+    on = np.isfinite(c).all(axis=-1)
+    return np.stack([u[on], v[on]], axis=1).astype(np.float32), c[on]
+
+
+def _tracker():
+    cfg = scorer_config()
+    return cfg, make_tracker(cfg)
+
+
+def test_the_door_scene_agrees_with_its_own_geometry():
+    """The scene's true tracks are the renderer's: a point's door coordinates, opened by theta, project to a
+    pixel where the renderer shows that same door point."""
+    pts, coords = _door_points()
+    assert len(pts) >= 20
+    for theta in (0.0, 0.3, 0.6):
+        frame, at = door_frame(theta)
+        uv = door_pixels(theta, coords)
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] <= 127) & (uv[:, 1] >= 0) & (uv[:, 1] <= 95)
+        got = at[np.rint(uv[inside, 1]).astype(int), np.rint(uv[inside, 0]).astype(int)]
+        ok = np.isfinite(got).all(axis=1)
+        assert ok.mean() > 0.9
+        # Within the half pixel that rounding moves a point (about 4 mm on the door at 0.9 m).
+        assert np.abs(got[ok] - coords[inside][ok]).max() < 0.01
+    np.testing.assert_allclose(door_pixels(0.0, coords), pts, atol=0.6)
+
+
+def test_the_door_is_followed_through_the_bar_and_its_turn():
+    """Lucas-Kanade loses the untextured door; the object tracker follows it within a pixel, and reports its
+    points hidden while the bar covers them, found again after."""
+    frames, thetas = door_episode(0.6)
+    pts, coords = _door_points()
+    true = np.stack([door_pixels(float(th), coords) for th in thetas])
+    cfg, lk = _tracker()
+    lk_tracks, _ = track_sequence(lk, frames, pts)
+    tracker = ObjectTracker(make_tracker(cfg), np.zeros(len(pts), int), radius_px=6, min_depth=0.1, max_depth=4.0)
+    tracks, visible = track_sequence(tracker, frames, pts)
+    err = np.linalg.norm(tracks - true, axis=2)
+    lk_err = np.linalg.norm(lk_tracks - true, axis=2)
+    assert np.median(err[-1]) < 1.0 and np.percentile(err[-1], 90) < 2.0, np.median(err[-1])
+    assert np.median(lk_err[-1]) > 3.0, np.median(lk_err[-1])  # what it fixes: the point tracker's drift
+    # Covered: the bar (12 px from bar_x) over the true position, while it passes (frames 2-12).
+    covered = np.zeros_like(visible)
+    for t in range(2, 13):
+        bar_x = 20 + 8.0 * (t - 2)
+        covered[t] = (true[t, :, 0] >= bar_x + 1) & (true[t, :, 0] <= bar_x + 10)
+    assert covered.sum() > 20
+    assert (~visible[covered]).mean() > 0.9
+    assert visible[-1].mean() > 0.9
+    assert np.isfinite(tracker.points_3d).all()
+
+
+def test_without_depth_the_objects_hold_and_without_groups_the_tracker_is_unchanged():
+    frames, _ = door_episode(0.6, n=12)
+    pts, _ = _door_points()
+    cfg, _ = _tracker()
+
+    def objects():
+        return ObjectTracker(make_tracker(cfg), np.zeros(len(pts), int), radius_px=6, min_depth=0.1, max_depth=4.0)
+
+    # Depth lost mid-episode: the door holds where it was last fitted, its points hidden.
+    lost = frames[:6] + [type(f)(rgb=f.rgb, stamp_ns=f.stamp_ns) for f in frames[6:]]
+    tracks, visible = track_sequence(objects(), lost, pts)
+    np.testing.assert_array_equal(tracks[-1], tracks[5])
+    assert not visible[6:].any()
+    # No depth from the start: the points are the inner tracker's alone.
+    no_depth = [type(f)(rgb=f.rgb, stamp_ns=f.stamp_ns) for f in frames]
+    tracks, visible = track_sequence(objects(), no_depth, pts)
+    lk_tracks, lk_visible = track_sequence(make_tracker(cfg), no_depth, pts)
+    np.testing.assert_array_equal(tracks, lk_tracks)
+    np.testing.assert_array_equal(visible, lk_visible)
+    icp = scorer_config(object_tracker='icp')
+    inner = make_tracker(icp)
+    assert object_tracker(inner, np.full(len(pts), -1), 128, icp, use_agent_mask=False) is inner
+    assert object_tracker(inner, None, 128, icp, use_agent_mask=False) is inner
+    assert object_tracker(inner, np.zeros(len(pts), int), 128, scorer_config(), use_agent_mask=False) is inner
+    assert isinstance(object_tracker(inner, np.zeros(len(pts), int), 128, icp, use_agent_mask=False), ObjectTracker)
+
+
+def test_the_reward_ranks_how_far_the_door_opened():
+    """End to end on RGB-D frames: the demo (with its agent masks, as a simulated demo has them) opens the door;
+    rollouts (no masks) open it all the way, most of the way, half way, or not at all. With the object tracker,
+    the demo's goal lies where the door's points end, and the returns rank the rollouts in that order; with
+    Lucas-Kanade alone the door's points never move, and every rollout scores the same."""
+    from synthetic import door_frame
+
+    from p2r_ros.core import EpisodeScorer, prepare_demo
+
+    demo_frames, thetas = door_episode(0.6, mask=True)
+    rollouts = [door_episode(th)[0] for th in (0.6, 0.45, 0.3, 0.0)]
+    returns = {}
+    for name in ('none', 'icp'):
+        cfg = scorer_config(grid_size=16, object_tracker=name)
+        demo = prepare_demo(demo_frames, cfg)
+        scorer = EpisodeScorer(demo, cfg)
+        returns[name] = [scorer.score(r).episode_return for r in rollouts]
+        if name == 'icp':
+            assert demo.metadata['counts']['object_tracked'] == demo.num_points >= 10
+            _, coords = door_frame(0.0)
+            at = coords[np.rint(demo.tracks_2d[0, :, 1]).astype(int), np.rint(demo.tracks_2d[0, :, 0]).astype(int)]
+            on = np.isfinite(at).all(axis=1)
+            assert on.mean() >= 0.9  # the selection's points lie on the door
+            goal = door_pixels(float(thetas[-1]), at[on])
+            assert np.median(np.linalg.norm(demo.tracks_2d[-1, on] - goal, axis=1)) < 1.5
+    assert np.all(np.diff(returns['icp']) < 0), returns
+    assert np.ptp(returns['none']) < 0.01 * abs(np.mean(returns['none'])), returns
