@@ -31,7 +31,8 @@ import numpy as np
 from p2r_ros.bench.metrics import TAPVID_SIZE, tapvid_metrics
 from p2r_ros.config import scorer_config
 from p2r_ros.core import kernels
-from p2r_ros.core.demo import check_frames, demo_from_selection, demo_uses_3d, select_seeds
+from p2r_ros.core.demo import _demo_tracker, check_frames, demo_from_selection, demo_uses_3d, select_seeds
+from p2r_ros.core.objtrack import object_tracker
 from p2r_ros.core.episode import EpisodeScorer
 from p2r_ros.core.track import make_tracker, track_sequence
 from p2r_ros.errors import P2RError
@@ -116,14 +117,22 @@ def evaluate_demo(demo_path: Path, rollout_paths: list[Path], config: Any) -> di
     size = frames[0].size
     scale = np.array([TAPVID_SIZE / size[1], TAPVID_SIZE / size[0]])
 
-    def tap(sub: np.ndarray) -> dict[str, float]:
-        out = tapvid_metrics(sel.tracks[:, sub], sel.visible[:, sub], true.tracks[:, sub], true.visible[:, sub], size)
+    def tap(sub: np.ndarray, tracks: np.ndarray | None = None, visible: np.ndarray | None = None) -> dict[str, float]:
+        tracks = sel.tracks[:, sub] if tracks is None else tracks
+        visible = sel.visible[:, sub] if visible is None else visible
+        out = tapvid_metrics(tracks, visible, true.tracks[:, sub], true.visible[:, sub], size)
         # The goal: where the points are in the demo's last frame (the reward's target), px at 256x256.
-        err = np.linalg.norm((sel.tracks[-1, sub] - true.tracks[-1, sub]) * scale, axis=1)
+        err = np.linalg.norm((tracks[-1] - true.tracks[-1, sub]) * scale, axis=1)
         out['goal_error_px'] = float(np.nanmedian(err)) if np.isfinite(err).any() else float('nan')
         return out
 
-    out['demo_tracking'] = {'kept': tap(keep), 'kept_on_moved': tap(keep & on_moved_any), 'oracle': tap(on_moved)}
+    if config.object_tracker == 'icp' and on_moved.any():
+        # The oracle's points tracked by the object tracker too, grouped by their true bodies.
+        oracle = tap(on_moved, *track_sequence(_oracle_tracker(_demo_tracker(config), seed_body[on_moved], size[1],
+                                                               config, masks=True), frames, sel.seeds[on_moved]))
+    else:
+        oracle = tap(on_moved)
+    out['demo_tracking'] = {'kept': tap(keep), 'kept_on_moved': tap(keep & on_moved_any), 'oracle': oracle}
     rollouts = []
     if demo is not None:
         scorer = EpisodeScorer(demo, config)
@@ -151,7 +160,9 @@ def evaluate_demo(demo_path: Path, rollout_paths: list[Path], config: Any) -> di
                 r['match_oracle'] = _match_accuracy(np.asarray(om), ouv, ovis)
                 start = ouv[ovis].astype(np.float32)
                 if len(start):
-                    otracks, ovisible = track_sequence(make_tracker(config), rframes, start)
+                    tracker = _oracle_tracker(make_tracker(config), np.asarray(seed_body[on_moved])[ovis],
+                                              rframes[0].size[1], config, masks=False)
+                    otracks, ovisible = track_sequence(tracker, rframes, start)
                     otrue = rtruth.tracks(start)
                     r['tracking_oracle'] = tapvid_metrics(otracks, ovisible, otrue.tracks, otrue.visible,
                                                           rframes[0].size)
@@ -159,6 +170,14 @@ def evaluate_demo(demo_path: Path, rollout_paths: list[Path], config: Any) -> di
     out['rollouts'] = rollouts
     out['rollout_means'] = _rollout_means(rollouts)
     return out
+
+
+def _oracle_tracker(inner: Any, bodies: np.ndarray, width: int, config: Any, *, masks: bool) -> Any:
+    """The tracker of the oracle's points: ``inner``, each true body's points one object where ``object_tracker``
+    is ``icp`` (:func:`p2r_ros.core.objtrack.object_tracker`)."""
+    groups = np.unique(bodies, return_inverse=True)[1] if len(bodies) else np.zeros(0, int)
+    use = bool(config.use_agent_mask) if masks else bool(config.agent_occlusion)
+    return object_tracker(inner, groups, width, config, use_agent_mask=use)
 
 
 #: A kept point's track that strays this far (px, the demo's own) from its true track was dragged.

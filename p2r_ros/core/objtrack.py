@@ -57,25 +57,32 @@ RADIUS_STEPS = 1.0
 MAX_ROTATION_STEP = 0.5
 
 
-def point_map(depth: np.ndarray, K: np.ndarray, box: tuple[int, int, int, int], *, min_depth: float,
-              max_depth: float, hide: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """3-D points and unit normals (camera frame, normals towards the camera) of the pixels of ``box``
-    ``(x0, y0, x1, y1)``: ``(h, w, 3)`` each, NaN where the depth is invalid, hidden, or at a depth edge."""
-    x0, y0, x1, y1 = box
-    z = np.asarray(depth[y0:y1, x0:x1], np.float64).copy()
-    z[~(np.isfinite(z) & (z >= min_depth) & (z <= max_depth) & (z > 0))] = np.nan
-    if hide is not None:
-        z[hide[y0:y1, x0:x1]] = np.nan
-    u, v = np.meshgrid(np.arange(x0, x1, dtype=np.float64), np.arange(y0, y1, dtype=np.float64))
-    P = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=-1)
-    dx = np.full_like(P, np.nan)
-    dy = np.full_like(P, np.nan)
-    dx[:, 1:-1] = P[:, 2:] - P[:, :-2]
-    dy[1:-1] = P[2:] - P[:-2]
-    N = np.cross(dx, dy)
+def surface_at(depth: np.ndarray, K: np.ndarray, u: np.ndarray, v: np.ndarray, *, min_depth: float,
+               max_depth: float, hide: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The surface the camera sees at integer pixels ``(u, v)``: ``(n, 3)`` camera-frame points and unit normals
+    (towards the camera, from the four neighbours' depth), NaN where a depth is invalid or hidden, or at the
+    image's border. Reads five depths a pixel, so that a fit costs what its model does, not the image."""
+    h, w = depth.shape[:2]
+    u = np.asarray(u, int)
+    v = np.asarray(v, int)
+    inside = (u >= 1) & (u < w - 1) & (v >= 1) & (v < h - 1)
+    uc, vc = np.clip(u, 1, w - 2), np.clip(v, 1, h - 2)
+
+    def point(du: int, dv: int) -> np.ndarray:
+        uu, vv = uc + du, vc + dv
+        z = np.asarray(depth[vv, uu], np.float64)
+        with np.errstate(invalid='ignore'):
+            ok = np.isfinite(z) & (z >= min_depth) & (z <= max_depth) & (z > 0)
+        if hide is not None:
+            ok &= ~hide[vv, uu]
+        z = np.where(ok & inside, z, np.nan)
+        return np.stack([(uu - K[0, 2]) * z / K[0, 0], (vv - K[1, 2]) * z / K[1, 1], z], axis=1)
+
+    P = point(0, 0)
+    N = np.cross(point(1, 0) - point(-1, 0), point(0, 1) - point(0, -1))
     with np.errstate(invalid='ignore', divide='ignore'):
-        N /= np.linalg.norm(N, axis=-1, keepdims=True)
-        N[(N * P).sum(-1) > 0] *= -1  # towards the camera
+        N /= np.linalg.norm(N, axis=1, keepdims=True)
+        N[(N * P).sum(axis=1) > 0] *= -1  # towards the camera
     return P, N
 
 
@@ -158,22 +165,24 @@ class ObjectTracker:
         self._K = K
         h, w = frame.size
         lo, hi = self.depth_range
-        P, N = point_map(frame.depth, K, (0, 0, w, h), min_depth=lo, max_depth=hi, hide=self._hide(frame))
+        hide = self._hide(frame)
         for g in np.unique(self.groups[self.groups >= 0]):
             members = np.flatnonzero(self.groups == g)
             region = region_near(pts[members], frame.depth, self.radius, tolerance=3 * FINE_TOLERANCE_M,
                                  min_depth=lo, max_depth=hi)
-            ok = region & np.isfinite(P).all(-1) & np.isfinite(N).all(-1)
-            X0, N0 = P[ok], N[ok]
+            rv, ru = np.nonzero(region)
+            if len(ru) > MAX_MODEL_POINTS:
+                pick = np.linspace(0, len(ru) - 1, MAX_MODEL_POINTS).astype(int)
+                ru, rv = ru[pick], rv[pick]
+            X0, N0 = surface_at(frame.depth, K, ru, rv, min_depth=lo, max_depth=hi, hide=hide)
+            ok = np.isfinite(X0).all(axis=1) & np.isfinite(N0).all(axis=1)
+            X0, N0 = X0[ok], N0[ok]
             if len(X0) < MIN_PAIRS:
                 continue
-            if len(X0) > MAX_MODEL_POINTS:
-                pick = np.linspace(0, len(X0) - 1, MAX_MODEL_POINTS).astype(int)
-                X0, N0 = X0[pick], N0[pick]
             ui = np.clip(np.rint(pts[members, 0]).astype(int), 0, w - 1)
             vi = np.clip(np.rint(pts[members, 1]).astype(int), 0, h - 1)
             q = lift_points(frame.depth, K, pts[members], min_depth=lo, max_depth=hi)
-            qn = N[vi, ui]
+            qn = surface_at(frame.depth, K, ui, vi, min_depth=lo, max_depth=hi)[1]
             self._objects[int(g)] = _Object(X0, N0, q, qn)
             self._members[int(g)] = members
             self.points_3d[members] = q
@@ -199,7 +208,7 @@ class ObjectTracker:
         hide = self._hide(frame)
         for g, obj in self._objects.items():
             members = self._members[g]
-            self._fit(obj, frame, hide, w, h, self._inner_motion(obj, frame, s.points[members], s.visible[members]))
+            self._fit(obj, frame, hide, self._inner_motion(obj, frame, s.points[members], s.visible[members]))
             X = obj.queries @ obj.R.T + obj.t
             uv = project_points(X, self._K)
             ok = np.isfinite(uv).all(axis=1)
@@ -239,9 +248,8 @@ class ObjectTracker:
         step = np.median(X[ok] - (obj.queries[ok] @ obj.R.T + obj.t), axis=0)
         return obj.R, obj.t + step
 
-    def _fit(self, obj: _Object, frame: Frame, hide: np.ndarray | None, w: int, h: int,
+    def _fit(self, obj: _Object, frame: Frame, hide: np.ndarray | None,
              inner: tuple[np.ndarray, np.ndarray] | None = None) -> None:
-        K = self._K
         R0, t0 = obj.R, obj.t
         starts = [(R0, t0)]
         if obj.velocity is not None:
@@ -249,21 +257,11 @@ class ObjectTracker:
             starts.append((dR @ R0, dR @ t0 + dt))
         if inner is not None:
             starts.append(inner)
-        # The depth is read only around where the object can be: its model's projection at either start, grown.
-        uv = np.vstack([project_points(obj.X0 @ R.T + t, K) for R, t in starts])
-        uv = uv[np.isfinite(uv).all(axis=1)]
-        if len(uv) == 0:
-            obj.velocity = None
-            return
-        margin = 0.5 * float(max(np.ptp(uv[:, 0]), np.ptp(uv[:, 1]))) + 4
-        box = (int(max(0, uv[:, 0].min() - margin)), int(max(0, uv[:, 1].min() - margin)),
-               int(min(w, uv[:, 0].max() + margin + 1)), int(min(h, uv[:, 1].max() + margin + 1)))
-        if box[2] - box[0] < 3 or box[3] - box[1] < 3:
-            obj.velocity = None
-            return
-        lo, hi = self.depth_range
-        P, N = point_map(frame.depth, K, box, min_depth=lo, max_depth=hi, hide=hide)
-        fits = [self._icp(obj, P, N, box, R, t) for R, t in starts]
+        distinct = [starts[0]]
+        for R, t in starts[1:]:  # the same start gives the same fit
+            if all(np.abs(R - Rd).max() > 1e-9 or np.abs(t - td).max() > 1e-9 for Rd, td in distinct):
+                distinct.append((R, t))
+        fits = [self._icp(obj, frame.depth, hide, R, t) for R, t in distinct]
         R, t, score = max(fits, key=lambda f: f[2])
         if score is None or not np.isfinite(score):
             obj.velocity = None
@@ -272,25 +270,22 @@ class ObjectTracker:
         obj.velocity = (dR, t - dR @ t0)
         obj.R, obj.t = R, t
 
-    def _icp(self, obj: _Object, P: np.ndarray, N: np.ndarray, box: tuple[int, int, int, int], R: np.ndarray,
+    def _icp(self, obj: _Object, depth: np.ndarray, hide: np.ndarray | None, R: np.ndarray,
              t: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
         """One coarse-to-fine point-to-plane fit from ``(R, t)``: the pose and its score (-inf where it failed)."""
         K = self._K
-        x0, y0 = box[0], box[1]
-        bh, bw = P.shape[:2]
+        lo, hi = self.depth_range
         tolerances = np.geomspace(COARSE_TOLERANCE_M, FINE_TOLERANCE_M, ITERATIONS)
         for it in range(ITERATIONS + 1):
             tol = tolerances[min(it, ITERATIONS - 1)]
             Xp = obj.X0 @ R.T + t
             Np = obj.N0 @ R.T
             uv = project_points(Xp, K)
-            fin = np.isfinite(uv).all(axis=1)
-            ui = np.rint(np.nan_to_num(uv[:, 0], nan=-1.0)).astype(int) - x0
-            vi = np.rint(np.nan_to_num(uv[:, 1], nan=-1.0)).astype(int) - y0
-            fin &= (ui >= 0) & (ui < bw) & (vi >= 0) & (vi < bh)
-            ui, vi = np.clip(ui, 0, bw - 1), np.clip(vi, 0, bh - 1)
-            Y, n = P[vi, ui], N[vi, ui]
-            fin &= np.isfinite(Y).all(axis=1) & np.isfinite(n).all(axis=1)
+            with np.errstate(invalid='ignore'):
+                uv = np.where(np.abs(uv) < 1e6, uv, -1.0)  # NaN and far off the image: no pixel
+            Y, n = surface_at(depth, K, np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int),
+                              min_depth=lo, max_depth=hi, hide=hide)
+            fin = np.isfinite(Y).all(axis=1) & np.isfinite(n).all(axis=1)
             with np.errstate(invalid='ignore'):
                 dz = Y[:, 2] - Xp[:, 2]
                 pair = fin & (np.abs(dz) < tol) & ((n * Np).sum(axis=1) > MIN_NORMAL_COSINE)
