@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from synthetic import door_episode, door_frame, door_pixels
 
 from p2r_ros.config import scorer_config
@@ -93,6 +94,7 @@ def test_without_depth_the_objects_hold_and_without_groups_the_tracker_is_unchan
     assert isinstance(object_tracker(inner, np.zeros(len(pts), int), 128, icp, use_agent_mask=False), ObjectTracker)
 
 
+@pytest.mark.slow
 def test_the_reward_ranks_how_far_the_door_opened():
     """End to end on RGB-D frames: the demo (with its agent masks, as a simulated demo has them) opens the door;
     rollouts (no masks) open it all the way, most of the way, half way, or not at all. With the object tracker,

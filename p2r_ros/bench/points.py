@@ -32,8 +32,8 @@ from p2r_ros.bench.metrics import TAPVID_SIZE, tapvid_metrics
 from p2r_ros.config import scorer_config
 from p2r_ros.core import kernels
 from p2r_ros.core.demo import _demo_tracker, check_frames, demo_from_selection, demo_uses_3d, select_seeds
-from p2r_ros.core.objtrack import object_tracker
 from p2r_ros.core.episode import EpisodeScorer
+from p2r_ros.core.objtrack import object_tracker
 from p2r_ros.core.track import make_tracker, track_sequence
 from p2r_ros.errors import P2RError
 from p2r_ros.sim.dataset import task_dirs
