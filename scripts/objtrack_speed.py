@@ -2,8 +2,7 @@
 
 The latency bench's drawer-open demo and rollout (recorded once into ``.cache/bench/latency`` by
 :func:`p2r_ros.bench.latency.ensure_frames`); the demo is prepared with the defaults, so that its objects (the rigid
-selection's groups) are the same for both. Each way is run three times, alternating, and the best of each is
-printed::
+selection's groups) are the same for both. Each way is run three times, alternating, and every run is printed::
 
     python scripts/objtrack_speed.py
 """
@@ -30,8 +29,8 @@ def main() -> None:
     groups = 0 if demo.groups is None else len(np.unique(demo.groups[demo.groups >= 0]))
     print(f'demo: {demo.num_points} points on {groups} objects; rollout: {len(frames)} frames of '
           f'{frames[0].size[1]}x{frames[0].size[0]}')
-    best: dict[str, np.ndarray] = {}
-    for _ in range(3):
+    for run in range(1, 4):
+        medians = {}
         for name in ('none', 'icp'):
             scorer = EpisodeScorer(demo, scorer_config(object_tracker=name))
             t0 = time.perf_counter()
@@ -43,11 +42,10 @@ def main() -> None:
                 scorer.step(f)
                 steps.append(time.perf_counter() - t0)
             scorer.abort()
-            row = np.array([start, np.median(steps), np.percentile(steps, 99)]) * 1000
-            best[name] = row if name not in best else np.minimum(best[name], row)
-    for name, (start, median, p99) in best.items():
-        print(f'object_tracker {name}: start {start:.1f} ms, step median {median:.2f} ms, p99 {p99:.2f} ms')
-    print(f'icp / none, step median: {best["icp"][1] / best["none"][1]:.0f}x')
+            medians[name] = 1000 * np.median(steps)
+            print(f'run {run}, object_tracker {name}: start {1000 * start:.1f} ms, step median {medians[name]:.2f} ms, '
+                  f'p99 {1000 * np.percentile(steps, 99):.2f} ms')
+        print(f'run {run}, icp / none, step median: {medians["icp"] / medians["none"]:.0f}x')
 
 
 if __name__ == '__main__':
