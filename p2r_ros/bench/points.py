@@ -175,7 +175,7 @@ def evaluate_demo(demo_path: Path, rollout_paths: list[Path], config: Any) -> di
 def _oracle_tracker(inner: Any, bodies: np.ndarray, width: int, config: Any, *, masks: bool) -> Any:
     """The tracker of the oracle's points: ``inner``, each true body's points one object where ``object_tracker``
     is ``icp`` (:func:`p2r_ros.core.objtrack.object_tracker`)."""
-    groups = np.unique(bodies, return_inverse=True)[1] if len(bodies) else np.zeros(0, int)
+    groups = np.unique(bodies, return_inverse=True)[1]
     use = bool(config.use_agent_mask) if masks else bool(config.agent_occlusion)
     return object_tracker(inner, groups, width, config, use_agent_mask=use)
 

@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 
 from p2r_ros.core.geometry import lift_points, project_points, sample_depth
-from p2r_ros.core.track import PointTracker, TrackStep
+from p2r_ros.core.track import PointTracker, TrackStep, mask_at, sample_image
 from p2r_ros.core.types import Frame
 from p2r_ros.errors import InputError
 
@@ -163,7 +163,6 @@ class ObjectTracker:
             return
         K = np.asarray(frame.K, np.float64)
         self._K = K
-        h, w = frame.size
         lo, hi = self.depth_range
         hide = self._hide(frame)
         for g in np.unique(self.groups[self.groups >= 0]):
@@ -179,9 +178,8 @@ class ObjectTracker:
             X0, N0 = X0[ok], N0[ok]
             if len(X0) < MIN_PAIRS:
                 continue
-            ui = np.clip(np.rint(pts[members, 0]).astype(int), 0, w - 1)
-            vi = np.clip(np.rint(pts[members, 1]).astype(int), 0, h - 1)
             q = lift_points(frame.depth, K, pts[members], min_depth=lo, max_depth=hi)
+            ui, vi = np.rint(pts[members]).astype(int).T
             qn = surface_at(frame.depth, K, ui, vi, min_depth=lo, max_depth=hi)[1]
             self._objects[int(g)] = _Object(X0, N0, q, qn)
             self._members[int(g)] = members
@@ -213,28 +211,25 @@ class ObjectTracker:
             uv = project_points(X, self._K)
             ok = np.isfinite(uv).all(axis=1)
             points[members] = np.where(ok[:, None], uv, self._points[members])
-            visible[members] = self._seen(frame, X, uv, obj.query_normals @ obj.R.T) & ok
+            visible[members] = self._seen(frame, X, uv, obj.query_normals @ obj.R.T, hide) & ok
             self.points_3d[members] = X
         np.clip(points[:, 0], 0, w - 1, out=points[:, 0])
         np.clip(points[:, 1], 0, h - 1, out=points[:, 1])
         self._points = points.astype(np.float32)
         return TrackStep(self._points.copy(), visible)
 
-    def _seen(self, frame: Frame, X: np.ndarray, uv: np.ndarray, normals: np.ndarray) -> np.ndarray:
-        """Visible: in the image, facing the camera, and nothing seen nearer than the point."""
+    def _seen(self, frame: Frame, X: np.ndarray, uv: np.ndarray, normals: np.ndarray,
+              hide: np.ndarray | None) -> np.ndarray:
+        """Visible: in the image, facing the camera, not on the agent (``hide``), and nothing seen nearer."""
         h, w = frame.size
         with np.errstate(invalid='ignore'):
             inside = np.isfinite(uv).all(axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) \
                 & (uv[:, 1] <= h - 1)
-        ui = np.clip(np.rint(np.nan_to_num(uv[:, 0])).astype(int), 0, w - 1)
-        vi = np.clip(np.rint(np.nan_to_num(uv[:, 1])).astype(int), 0, h - 1)
-        z = np.asarray(frame.depth, np.float64)[vi, ui]
+        z = sample_image(frame.depth, np.nan_to_num(uv)).astype(np.float64)
         with np.errstate(invalid='ignore'):
             covered = np.isfinite(z) & (z > 0) & (z < X[:, 2] - FINE_TOLERANCE_M)
             facing = ~((normals * X).sum(axis=1) > 0)  # NaN normals (a depth edge) count as facing
-        hide = self._hide(frame)
-        on_agent = hide[vi, ui] if hide is not None else np.zeros(len(X), bool)
-        return inside & ~covered & facing & ~on_agent
+        return inside & ~covered & facing & ~mask_at(hide, uv)
 
     def _inner_motion(self, obj: _Object, frame: Frame, points: np.ndarray,
                       visible: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -263,7 +258,7 @@ class ObjectTracker:
                 distinct.append((R, t))
         fits = [self._icp(obj, frame.depth, hide, R, t) for R, t in distinct]
         R, t, score = max(fits, key=lambda f: f[2])
-        if score is None or not np.isfinite(score):
+        if not np.isfinite(score):
             obj.velocity = None
             return
         dR = R @ R0.T
