@@ -1,4 +1,5 @@
-"""The rollout's cost per frame at 640x480 with ``object_tracker`` none (the tracker alone) and icp, in one run.
+"""The rollout's cost per frame at 640x480 with ``object_tracker`` none (the tracker alone) and icp (its fit
+compiled, as a scorer with it runs, and as numpy statements), in one run.
 
 The latency bench's drawer-open demo and rollout (recorded once into ``.cache/bench/latency`` by
 :func:`p2r_ros.bench.latency.ensure_frames`); the demo is prepared with the defaults, so that its objects (the rigid
@@ -20,6 +21,8 @@ from p2r_ros.core import EpisodeScorer, kernels
 from p2r_ros.io.bag import read_frames
 from p2r_ros.io.demo_source import load_demo
 
+FIT = ('surface_at', 'icp_fit')  # the object tracker's kernels
+
 
 def main() -> None:
     kernels.use_compiled()
@@ -29,9 +32,13 @@ def main() -> None:
     groups = 0 if demo.groups is None else len(np.unique(demo.groups[demo.groups >= 0]))
     print(f'demo: {demo.num_points} points on {groups} objects; rollout: {len(frames)} frames of '
           f'{frames[0].size[1]}x{frames[0].size[0]}')
+    compiled = {name: getattr(kernels, name) for name in FIT}
     for run in range(1, 4):
         medians = {}
-        for name in ('none', 'icp'):
+        for way in ('none', 'icp', 'icp, numpy fit'):
+            name = way.split(',')[0]
+            for fn in FIT:
+                setattr(kernels, fn, getattr(kernels.numpy_kernels, fn) if 'numpy' in way else compiled[fn])
             scorer = EpisodeScorer(demo, scorer_config(object_tracker=name))
             t0 = time.perf_counter()
             scorer.start(frames[0])
@@ -42,10 +49,11 @@ def main() -> None:
                 scorer.step(f)
                 steps.append(time.perf_counter() - t0)
             scorer.abort()
-            medians[name] = 1000 * np.median(steps)
-            print(f'run {run}, object_tracker {name}: start {1000 * start:.1f} ms, step median {medians[name]:.2f} ms, '
+            medians[way] = 1000 * np.median(steps)
+            print(f'run {run}, object_tracker {way}: start {1000 * start:.1f} ms, step median {medians[way]:.2f} ms, '
                   f'p99 {1000 * np.percentile(steps, 99):.2f} ms')
-        print(f'run {run}, icp / none, step median: {medians["icp"] / medians["none"]:.0f}x')
+        print(f'run {run}, step medians: icp / none {medians["icp"] / medians["none"]:.1f}x, numpy fit / compiled '
+              f'{medians["icp, numpy fit"] / medians["icp"]:.1f}x')
 
 
 if __name__ == '__main__':

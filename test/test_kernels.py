@@ -194,3 +194,80 @@ def test_warm_up_compiles_what_the_pipeline_calls(scene):
         lift_points(d, K, pts.astype(np.float64), min_depth=0.05, max_depth=10.0, hold=np.zeros((len(pts), 3)))
         sample_depth(d, pts, min_depth=0.05, max_depth=10.0)
     assert (len(kernels.lift.signatures), len(kernels.sample_depth.signatures)) == before  # nothing compiled late
+
+
+def _box_scene(angle: float = 0.0, shift: float = 0.0):
+    """A depth image of a tilted plane with a box on it (turned by ``angle`` about the camera's axis and moved by
+    ``shift`` sideways), 64x48, with holes; its intrinsics and the box's pixels."""
+    h, w = 48, 64
+    K = np.array([[60.0, 0, 31.5], [0, 60.0, 23.5], [0, 0, 1]])
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    x, y = (u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]
+    c, s = np.cos(angle), np.sin(angle)
+    xr, yr = c * x + s * y - shift, -s * x + c * y
+    depth = 1.0 + 0.3 * y  # the plane, farther down the image
+    box = (np.abs(xr) < 0.15) & (np.abs(yr + 0.05) < 0.12)
+    depth = np.where(box, 0.85 + 0.2 * xr, depth).astype(np.float32)
+    depth[5, 7] = np.nan
+    depth[40, 50] = 0.0
+    return depth, K, box
+
+
+def test_numpy_and_compiled_surface_and_fit_agree():
+    """The object tracker's kernels: the same surface points and normals bit for bit, and the same fit to 1e-9
+    (the normal equations are summed in another order), the same score, on and off an agent mask."""
+    from p2r_ros.core import kernels_compiled
+
+    depth, K, box = _box_scene()
+    moved, _, _ = _box_scene(angle=0.05, shift=0.02)
+    v, u = np.nonzero(np.ones(depth.shape, bool))
+    u, v = u.astype(np.intp), v.astype(np.intp)
+    mask = np.zeros(depth.shape, bool)
+    mask[20:30, 40:50] = True
+    tol = np.geomspace(0.1, 0.02, 12)
+    for hide in (np.zeros((0, 0), bool), mask):
+        (Pa, Na), (Pc, Nc) = _both(lambda m: m.surface_at(depth, K, u, v, 0.1, 5.0, hide))
+        np.testing.assert_array_equal(Pa, Pc)
+        np.testing.assert_array_equal(Na, Nc)
+        ok = np.isfinite(Pa).all(axis=1) & np.isfinite(Na).all(axis=1)
+        assert 0.8 * len(u) < ok.sum() < len(u)  # the border, the holes and the mask are NaN
+        ok &= box.ravel()  # the model: the box
+        fits = _both(lambda m: m.icp_fit(Pa[ok], Na[ok], moved, hide, K, np.eye(3), np.zeros(3), 0.1, 5.0, np.nan,
+                                         tol, 0.7, 10, 0.01, 0.3, 0.5))
+        (Ra, ta, sa, ra), (Rc, tc, sc, rc) = fits
+        np.testing.assert_allclose(Ra, Rc, atol=1e-9)
+        np.testing.assert_allclose(ta, tc, atol=1e-9)
+        assert sa == sc and 0.5 * ok.sum() < sa <= ok.sum()
+        assert np.isclose(ra, rc, rtol=1e-9)
+    assert kernels_compiled.icp_fit(Pa[ok][:5], Na[ok][:5], moved, mask, K, np.eye(3), np.zeros(3), 0.1, 5.0,
+                                    np.nan, tol, 0.7, 10, 0.01, 0.3, 0.5)[2] == -np.inf  # too few pairs
+
+
+def test_rotation_is_rodrigues():
+    import cv2
+
+    from p2r_ros.core import kernels_compiled
+
+    rng = np.random.default_rng(4)
+    for w in list(rng.normal(0, 0.3, (20, 3))) + [np.zeros(3), np.array([1e-13, 0, 0])]:
+        a, b = kernels.rotation(w), kernels_compiled.rotation(w)
+        np.testing.assert_allclose(a, cv2.Rodrigues(w.reshape(3, 1))[0], atol=1e-12)
+        np.testing.assert_array_equal(a, b)
+
+
+def test_a_scorer_with_the_object_tracker_compiles_the_kernels_when_it_warms_up():
+    """The node warms its scorer up as the demo loads: with ``object_tracker: icp`` (numpy's fit is too slow for
+    30 Hz) that switches the process to the compiled kernels, and with the defaults it does not."""
+    import subprocess
+    import sys
+
+    from conftest import BAGS
+
+    code = ('import sys; from p2r_ros.config import scorer_config; from p2r_ros.core import EpisodeScorer, kernels; '
+            'from p2r_ros.io.demo_source import load_demo; '
+            'cfg = scorer_config(object_tracker=sys.argv[2]); demo = load_demo(sys.argv[1], cfg); '
+            'assert demo.groups is not None; EpisodeScorer(demo, cfg).warm_up(); print(kernels.compiled())')
+    demo = str(BAGS / 'drawer-open-v3' / 'demo_00')
+    for name, want in (('none', 'False'), ('icp', 'True')):
+        out = subprocess.run([sys.executable, '-c', code, demo, name], capture_output=True, text=True, timeout=300)
+        assert out.returncode == 0 and out.stdout.split() == [want], out.stdout + out.stderr

@@ -122,3 +122,39 @@ def test_the_reward_ranks_how_far_the_door_opened():
             assert np.median(np.linalg.norm(demo.tracks_2d[-1, on] - goal, axis=1)) < 1.5
     assert np.all(np.diff(returns['icp']) < 0), returns
     assert np.ptp(returns['none']) < 0.01 * abs(np.mean(returns['none'])), returns
+
+
+def test_the_compiled_fit_is_numpys_and_is_compiled_ahead():
+    """Offline scoring's numba fit gives numpy's tracks (to 1e-4 px), and warm_up compiled every type that the
+    tracker passes it (a read-only depth view as the node's, an agent mask): none is compiled mid-episode."""
+    from dataclasses import replace
+
+    from p2r_ros.core import kernels, kernels_compiled
+
+    frames, _ = door_episode(0.6, n=14)
+    pts, _ = _door_points()
+    cfg, _ = _tracker()
+    views = []
+    for f in frames:
+        depth = f.depth.copy()
+        depth.flags.writeable = False
+        views.append(replace(f, depth=depth, agent_mask=np.zeros(f.size, np.uint8)))
+
+    def run(module):
+        saved = {name: getattr(kernels, name) for name in ('surface_at', 'icp_fit')}
+        try:
+            for name in saved:
+                setattr(kernels, name, getattr(module, name))
+            tracker = ObjectTracker(make_tracker(cfg), np.zeros(len(pts), int), radius_px=6, min_depth=0.1,
+                                    max_depth=4.0)
+            return track_sequence(tracker, views, pts)
+        finally:
+            for name, fn in saved.items():
+                setattr(kernels, name, fn)
+
+    kernels.use_compiled()
+    before = len(kernels_compiled.icp_fit.signatures), len(kernels_compiled.surface_at.signatures)
+    (ta, va), (tc, vc) = run(kernels.numpy_kernels), run(kernels_compiled)
+    assert (len(kernels_compiled.icp_fit.signatures), len(kernels_compiled.surface_at.signatures)) == before
+    np.testing.assert_allclose(ta, tc, atol=1e-4)
+    np.testing.assert_array_equal(va, vc)

@@ -17,6 +17,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from p2r_ros.core import kernels
 from p2r_ros.core.align import Alignment, fit_alignment, resolve_alignment
 from p2r_ros.core.geometry import lift_points, project_points, valid_depth_fraction
 from p2r_ros.core.objtrack import object_tracker
@@ -77,7 +78,11 @@ class EpisodeScorer:
     def warm_up(self, *, cross_view: bool = True) -> None:
         """Do ahead of the first episode what its start would otherwise wait for: build ``cross_view_matcher`` (with
         ``cross_view``; :attr:`cross_view_note` says when it cannot be), and let the matchers prepare the demo's first
-        frame (its features, when they keep any)."""
+        frame (its features, when they keep any). With ``object_tracker: icp``, switch the process to the compiled
+        kernels (:func:`p2r_ros.core.kernels.use_compiled`): numpy's fit costs about 60 ms a frame at 640x480, the
+        compiled one about 10 (docs/performance.md)."""
+        if self.config.object_tracker == 'icp' and self.demo.groups is not None:
+            kernels.use_compiled()
         cross = self.cross_view_matcher()[0] if cross_view else self.matcher
         for matcher in (self.matcher,) if cross is self.matcher else (self.matcher, cross):
             prepare = getattr(matcher, 'prepare_demo', None)

@@ -1,16 +1,20 @@
 """The per-frame kernels of tracking and lifting: depth sampling, lifting, the Lucas-Kanade window, its
-forward-backward verdict and the drift check.
+forward-backward verdict and the drift check; and the object tracker's surface sampling and ICP fit.
 
-Two implementations give the same results bit for bit (``test/test_kernels.py`` checks each against the
-other): numpy statements here, the default, and the same work as numba loops
-(:mod:`p2r_ros.core.kernels_compiled`), which :func:`use_compiled` switches to. The loops save about
-0.1 ms a frame, which counts when a rescoring worker scores thousands of frames a second, and cost a process
-about 120 MB (numba and LLVM), which counts on a robot's computer. So offline scoring (:func:`score_episode
-<p2r_ros.rescore.score_episode>`, the benches) compiles them, and the live node keeps numpy: at 30 Hz, 0.1 ms
-is 0.3 % of a frame.
+Two implementations give the same results (``test/test_kernels.py`` checks each against the other): numpy
+statements here, the default, and the same work as numba loops (:mod:`p2r_ros.core.kernels_compiled`), which
+:func:`use_compiled` switches to. They agree bit for bit, except the fit, whose normal equations the loop sums
+in another order (to 1e-9). For the point tracker the loops save about 0.1 ms a frame, which counts when a
+rescoring worker scores thousands of frames a second, and cost a process about 120 MB (numba and LLVM), which
+counts on a robot's computer. So offline scoring (:func:`score_episode <p2r_ros.rescore.score_episode>`, the
+benches) compiles them, and the live node keeps numpy: at 30 Hz, 0.1 ms is 0.3 % of a frame. The object
+tracker's fit (``object_tracker: icp``) is another matter, about 60 ms a frame with numpy at 640x480 and about
+10 compiled, so a scorer that uses it compiles the kernels as it warms up
+(:meth:`p2r_ros.core.episode.EpisodeScorer.warm_up`), in the node too.
 
-Callers use the documented wrappers in :mod:`p2r_ros.core.geometry` and :mod:`p2r_ros.core.track`, which
-call these through the module (``kernels.lift(...)``), so that :func:`use_compiled` reaches them.
+Callers use the documented wrappers in :mod:`p2r_ros.core.geometry`, :mod:`p2r_ros.core.track` and
+:mod:`p2r_ros.core.objtrack`, which call these through the module (``kernels.lift(...)``), so that
+:func:`use_compiled` reaches them.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ import types
 import numpy as np
 
 _NO_DEPTH = 1e30  # sorts after every valid depth (max_depth_m <= 1000); never read for a window with one
-_NAMES = ('sample_depth', 'lift', 'window', 'lk_verdict', 'hide_drifted')
+_NAMES = ('sample_depth', 'lift', 'window', 'lk_verdict', 'hide_drifted', 'surface_at', 'icp_fit')
 
 
 @functools.lru_cache(maxsize=8)
@@ -115,6 +119,101 @@ def hide_drifted(visible: np.ndarray, idx: np.ndarray, ref: np.ndarray, ref_norm
     ncc = np.cumsum(ref[idx] * c, axis=1)[:, -1] / np.maximum(rn * norm, 1e-6)
     flat = (rn < 1e-3) & (norm < 1e-3)
     visible[idx[~flat & (ncc < threshold)]] = False
+
+
+def surface_at(depth: np.ndarray, K: np.ndarray, u: np.ndarray, v: np.ndarray, min_depth: float, max_depth: float,
+               hide: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The surface at integer pixels ``(u, v)``: ``(n, 3)`` camera-frame points and unit normals towards the
+    camera (from the four neighbours' depth); NaN where one of the five depths is invalid or on ``hide`` (an
+    ``(H, W)`` bool mask, or ``(0, 0)`` for none), or at the image's border."""
+    h, w = depth.shape[:2]
+    inside = (u >= 1) & (u < w - 1) & (v >= 1) & (v < h - 1)
+    uc, vc = np.clip(u, 1, w - 2), np.clip(v, 1, h - 2)
+
+    def point(du: int, dv: int) -> np.ndarray:
+        uu, vv = uc + du, vc + dv
+        z = np.asarray(depth[vv, uu], np.float64)
+        with np.errstate(invalid='ignore'):
+            ok = (z >= min_depth) & (z <= max_depth) & (z > 0)  # False for NaN and inf too
+        if hide.shape[0]:
+            ok &= ~hide[vv, uu]
+        z = np.where(ok & inside, z, np.nan)
+        return np.stack([(uu - K[0, 2]) * z / K[0, 0], (vv - K[1, 2]) * z / K[1, 1], z], axis=1)
+
+    P = point(0, 0)
+    a, b = point(1, 0) - point(-1, 0), point(0, 1) - point(0, -1)
+    N = np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                  a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
+    with np.errstate(invalid='ignore', divide='ignore'):
+        N /= np.sqrt(N[:, 0] * N[:, 0] + N[:, 1] * N[:, 1] + N[:, 2] * N[:, 2])[:, None]
+        N[N[:, 0] * P[:, 0] + N[:, 1] * P[:, 1] + N[:, 2] * P[:, 2] > 0] *= -1  # towards the camera
+    return P, N
+
+
+def rotation(w: np.ndarray) -> np.ndarray:
+    """The rotation matrix of axis-angle ``w`` (Rodrigues' formula; the identity below 1e-12 rad)."""
+    theta = math.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+    if theta < 1e-12:
+        return np.eye(3)
+    k = w / theta
+    c, s = math.cos(theta), math.sin(theta)
+    cross = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return c * np.eye(3) + (1.0 - c) * np.outer(k, k) + s * cross
+
+
+def icp_fit(X0: np.ndarray, N0: np.ndarray, depth: np.ndarray, hide: np.ndarray, K: np.ndarray, R: np.ndarray,
+            t: np.ndarray, min_depth: float, max_depth: float, ref_trace: float, tolerances: np.ndarray,
+            min_cosine: float, min_pairs: int, damping: float, damping_floor: float,
+            max_rotation: float) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """One coarse-to-fine point-to-plane fit of a model (``X0`` points, ``N0`` normals) to ``depth`` from pose
+    ``(R, t)``, with projective association: ``(R, t, score, ref_trace)``.
+
+    Iteration ``i`` pairs a model point with the surface at its pixel where their depths agree within
+    ``tolerances[i]`` and their normals to ``min_cosine``, and takes one damped, Huber-weighted Gauss-Newton
+    step. The score (after the last step) is the pairs less the model points the camera sees through (something
+    farther, facing it); -inf where a step had fewer than ``min_pairs`` pairs or diverged (a rotation step over
+    ``max_rotation``). ``ref_trace``: the normal equations' trace of the object's first fit (NaN: this is it),
+    which floors the damping at ``damping_floor`` of it; returned, set where it was NaN.
+    """
+    iterations = len(tolerances)
+    for it in range(iterations + 1):
+        tol = tolerances[min(it, iterations - 1)]
+        Xp = X0 @ R.T + t
+        Np = N0 @ R.T
+        with np.errstate(divide='ignore', invalid='ignore'):
+            u = K[0, 0] * Xp[:, 0] / Xp[:, 2] + K[0, 2]
+            v = K[1, 1] * Xp[:, 1] / Xp[:, 2] + K[1, 2]
+            bad = ~(Xp[:, 2] > 0) | ~(np.abs(u) < 1e6) | ~(np.abs(v) < 1e6)  # behind, NaN or far off: no pixel
+        ui = np.where(bad, -1, np.rint(np.where(bad, 0.0, u))).astype(np.intp)
+        vi = np.where(bad, -1, np.rint(np.where(bad, 0.0, v))).astype(np.intp)
+        Y, n = numpy_kernels.surface_at(depth, K, ui, vi, min_depth, max_depth, hide)  # numpy's, compiled or not
+        fin = ~np.isnan(Y[:, 2]) & ~np.isnan(n[:, 0])
+        with np.errstate(invalid='ignore'):
+            dz = Y[:, 2] - Xp[:, 2]
+            pair = fin & (np.abs(dz) < tol) & (n[:, 0] * Np[:, 0] + n[:, 1] * Np[:, 1] + n[:, 2] * Np[:, 2] > min_cosine)
+            if it == iterations:
+                facing = Np[:, 0] * Xp[:, 0] + Np[:, 1] * Xp[:, 1] + Np[:, 2] * Xp[:, 2] < 0
+                through = fin & facing & (dz > tol)
+                return R, t, float(pair.sum() - through.sum()), ref_trace
+        if pair.sum() < min_pairs:
+            return R, t, -math.inf, ref_trace
+        Xo, no, Yo = Xp[pair], n[pair], Y[pair]
+        r = (Xo[:, 0] - Yo[:, 0]) * no[:, 0] + (Xo[:, 1] - Yo[:, 1]) * no[:, 1] + (Xo[:, 2] - Yo[:, 2]) * no[:, 2]
+        J = np.stack([Xo[:, 1] * no[:, 2] - Xo[:, 2] * no[:, 1], Xo[:, 2] * no[:, 0] - Xo[:, 0] * no[:, 2],
+                      Xo[:, 0] * no[:, 1] - Xo[:, 1] * no[:, 0], no[:, 0], no[:, 1], no[:, 2]], axis=1)
+        wgt = 1.0 / np.maximum(1.0, np.abs(r) / (tol / 4))  # Huber
+        A = J.T @ (J * wgt[:, None])
+        b = J.T @ (wgt * r)
+        tr = float(np.trace(A))
+        if math.isnan(ref_trace):
+            ref_trace = tr
+        A += (damping * max(tr, damping_floor * ref_trace) / 6 + 1e-12) * np.eye(6)
+        xi = -np.linalg.solve(A, b)
+        if not np.isfinite(xi).all() or math.sqrt(xi[0] * xi[0] + xi[1] * xi[1] + xi[2] * xi[2]) > max_rotation:
+            return R, t, -math.inf, ref_trace
+        dR = rotation(xi[:3])
+        R, t = dR @ R, dR @ t + xi[3:]
+    return R, t, -math.inf, ref_trace  # not reached
 
 
 #: The numpy statements, whichever this module's names point to (:func:`use_compiled` rebinds those).

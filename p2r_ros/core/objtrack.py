@@ -27,9 +27,9 @@ from __future__ import annotations
 
 from typing import Any
 
-import cv2
 import numpy as np
 
+from p2r_ros.core import kernels
 from p2r_ros.core.geometry import lift_points, project_points, sample_depth
 from p2r_ros.core.track import PointTracker, TrackStep, mask_at, sample_image
 from p2r_ros.core.types import Frame
@@ -53,8 +53,11 @@ DAMPING_FLOOR = 0.3
 MAX_MODEL_POINTS = 2000
 #: The model is the surface within this many seed-grid steps of the object's points.
 RADIUS_STEPS = 1.0
-#: A first rotation step larger than this (rad) is a diverged fit.
+#: A rotation step larger than this (rad): the fit diverged.
 MAX_ROTATION_STEP = 0.5
+#: The depth tolerance of each iteration.
+_TOLERANCES = np.geomspace(COARSE_TOLERANCE_M, FINE_TOLERANCE_M, ITERATIONS)
+_NO_MASK = np.zeros((0, 0), bool)
 
 
 def surface_at(depth: np.ndarray, K: np.ndarray, u: np.ndarray, v: np.ndarray, *, min_depth: float,
@@ -62,28 +65,10 @@ def surface_at(depth: np.ndarray, K: np.ndarray, u: np.ndarray, v: np.ndarray, *
     """The surface the camera sees at integer pixels ``(u, v)``: ``(n, 3)`` camera-frame points and unit normals
     (towards the camera, from the four neighbours' depth), NaN where a depth is invalid or hidden, or at the
     image's border. Reads five depths a pixel, so that a fit costs what its model does, not the image."""
-    h, w = depth.shape[:2]
-    u = np.asarray(u, int)
-    v = np.asarray(v, int)
-    inside = (u >= 1) & (u < w - 1) & (v >= 1) & (v < h - 1)
-    uc, vc = np.clip(u, 1, w - 2), np.clip(v, 1, h - 2)
-
-    def point(du: int, dv: int) -> np.ndarray:
-        uu, vv = uc + du, vc + dv
-        z = np.asarray(depth[vv, uu], np.float64)
-        with np.errstate(invalid='ignore'):
-            ok = np.isfinite(z) & (z >= min_depth) & (z <= max_depth) & (z > 0)
-        if hide is not None:
-            ok &= ~hide[vv, uu]
-        z = np.where(ok & inside, z, np.nan)
-        return np.stack([(uu - K[0, 2]) * z / K[0, 0], (vv - K[1, 2]) * z / K[1, 1], z], axis=1)
-
-    P = point(0, 0)
-    N = np.cross(point(1, 0) - point(-1, 0), point(0, 1) - point(0, -1))
-    with np.errstate(invalid='ignore', divide='ignore'):
-        N /= np.linalg.norm(N, axis=1, keepdims=True)
-        N[(N * P).sum(axis=1) > 0] *= -1  # towards the camera
-    return P, N
+    # One type for each argument, as the kernels were compiled (:func:`p2r_ros.core.kernels_compiled.warm_up`).
+    return kernels.surface_at(depth, np.array(K, np.float64), np.ascontiguousarray(u, np.intp),
+                              np.ascontiguousarray(v, np.intp), float(min_depth), float(max_depth),
+                              _NO_MASK if hide is None else np.ascontiguousarray(hide, bool))
 
 
 def region_near(points: np.ndarray, depth: np.ndarray, radius: int, *, tolerance: float, min_depth: float,
@@ -161,7 +146,7 @@ class ObjectTracker:
         self.points_3d = np.full((len(pts), 3), np.nan)
         if not frame.has_3d:
             return
-        K = np.asarray(frame.K, np.float64)
+        K = np.array(frame.K, np.float64)  # a writable copy: the compiled kernels' type
         self._K = K
         lo, hi = self.depth_range
         hide = self._hide(frame)
@@ -267,45 +252,17 @@ class ObjectTracker:
 
     def _icp(self, obj: _Object, depth: np.ndarray, hide: np.ndarray | None, R: np.ndarray,
              t: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-        """One coarse-to-fine point-to-plane fit from ``(R, t)``: the pose and its score (-inf where it failed)."""
-        K = self._K
+        """One coarse-to-fine point-to-plane fit from ``(R, t)`` (:func:`p2r_ros.core.kernels.icp_fit`): the pose
+        and its score (-inf where it failed)."""
         lo, hi = self.depth_range
-        tolerances = np.geomspace(COARSE_TOLERANCE_M, FINE_TOLERANCE_M, ITERATIONS)
-        for it in range(ITERATIONS + 1):
-            tol = tolerances[min(it, ITERATIONS - 1)]
-            Xp = obj.X0 @ R.T + t
-            Np = obj.N0 @ R.T
-            uv = project_points(Xp, K)
-            with np.errstate(invalid='ignore'):
-                uv = np.where(np.abs(uv) < 1e6, uv, -1.0)  # NaN and far off the image: no pixel
-            Y, n = surface_at(depth, K, np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int),
-                              min_depth=lo, max_depth=hi, hide=hide)
-            fin = np.isfinite(Y).all(axis=1) & np.isfinite(n).all(axis=1)
-            with np.errstate(invalid='ignore'):
-                dz = Y[:, 2] - Xp[:, 2]
-                pair = fin & (np.abs(dz) < tol) & ((n * Np).sum(axis=1) > MIN_NORMAL_COSINE)
-                if it == ITERATIONS:
-                    # The model points where the camera sees through them (something farther) count against.
-                    through = fin & ((Np * Xp).sum(axis=1) < 0) & (dz > tol)
-                    return R, t, float(pair.sum() - through.sum())
-            if pair.sum() < MIN_PAIRS:
-                return R, t, -np.inf
-            Xo, no = Xp[pair], n[pair]
-            r = ((Xo - Y[pair]) * no).sum(axis=1)
-            J = np.concatenate([np.cross(Xo, no), no], axis=1)
-            wgt = 1.0 / np.maximum(1.0, np.abs(r) / (tol / 4))  # Huber
-            A = J.T @ (J * wgt[:, None])
-            b = J.T @ (wgt * r)
-            tr = float(np.trace(A))
-            if obj.ref_trace is None:
-                obj.ref_trace = tr
-            A += (DAMPING * max(tr, DAMPING_FLOOR * obj.ref_trace) / 6 + 1e-12) * np.eye(6)
-            xi = -np.linalg.solve(A, b)
-            if not np.isfinite(xi).all() or np.linalg.norm(xi[:3]) > MAX_ROTATION_STEP:
-                return R, t, -np.inf
-            dR = cv2.Rodrigues(xi[:3].reshape(3, 1))[0]
-            R, t = dR @ R, dR @ t + xi[3:]
-        return R, t, -np.inf  # not reached
+        ref = np.nan if obj.ref_trace is None else obj.ref_trace
+        R, t, score, ref = kernels.icp_fit(obj.X0, obj.N0, depth, _NO_MASK if hide is None else hide, self._K,
+                                           np.ascontiguousarray(R, np.float64), np.asarray(t, np.float64), lo, hi,
+                                           ref, _TOLERANCES, MIN_NORMAL_COSINE, MIN_PAIRS, DAMPING, DAMPING_FLOOR,
+                                           MAX_ROTATION_STEP)
+        if np.isfinite(ref):
+            obj.ref_trace = float(ref)
+        return R, t, score
 
 
 def object_tracker(inner: PointTracker, groups: np.ndarray | None, frame_width: int, config: Any, *,
