@@ -676,7 +676,8 @@ class LivePipeline:
     # -- pairing ---------------------------------------------------------------------------------
     def _pairer_needs(self) -> tuple[tuple[str, ...], bool]:
         cfg, ncfg = self._scorer_cfg, self._node_cfg
-        depth = ncfg.use_depth and cfg.point_dims != '2d'
+        # 3-D points need depth, and so does the object tracker (in 2-D too: it fits each object to the depth).
+        depth = ncfg.use_depth and (cfg.point_dims != '2d' or cfg.object_tracker == 'icp')
         mask = cfg.tracker == 'lk' and cfg.agent_occlusion  # the one user of a rollout mask
         # A camera of known pose needs its K to see the demo from there, in 2-D too: frames wait for camera_info.
         info = depth or (self._camera_pose is not None and cfg.view_warp != 'off')

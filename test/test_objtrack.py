@@ -158,3 +158,27 @@ def test_the_compiled_fit_is_numpys_and_is_compiled_ahead():
     assert (len(kernels_compiled.icp_fit.signatures), len(kernels_compiled.surface_at.signatures)) == before
     np.testing.assert_allclose(ta, tc, atol=1e-4)
     np.testing.assert_array_equal(va, vc)
+
+
+def test_a_rollout_without_depth_is_tracked_by_the_point_tracker_and_says_so():
+    from conftest import BAGS
+
+    from p2r_ros.core import EpisodeScorer
+    from p2r_ros.core.types import Frame
+    from p2r_ros.io.bag import read_frames
+    from p2r_ros.io.demo_source import load_demo
+
+    cfg = scorer_config(object_tracker='icp', point_dims='2d')
+    demo = load_demo(BAGS / 'drawer-open-v3' / 'demo_00', cfg)
+    assert demo.groups is not None
+    rollout = read_frames(BAGS / 'drawer-open-v3' / 'rollout_000')[:5]
+    bare = [Frame(rgb=f.rgb, stamp_ns=f.stamp_ns) for f in rollout]
+    scorer = EpisodeScorer(demo, cfg)
+    started = scorer.start(bare[0])
+    assert any('object_tracker is icp but' in w and 'provide depth and camera_info' in w for w in started.warnings)
+    assert not isinstance(scorer._tracker, ObjectTracker)
+    for f in bare[1:]:
+        assert np.isfinite(scorer.step(f))
+    scorer.abort()
+    assert not any('object_tracker' in w for w in scorer.start(rollout[0]).warnings)
+    assert isinstance(scorer._tracker, ObjectTracker)

@@ -93,7 +93,8 @@ class Bench:
 
         self.rclpy = rclpy
         self.ctx = rclpy.Context()
-        rclpy.init(context=self.ctx)
+        # Not the bench's own command line: rcl would read its --node-param NAME:=VALUE as remapping rules.
+        rclpy.init(context=self.ctx, args=sys.argv[:1])
         self.node = rclpy.create_node('p2r_latency_bench', context=self.ctx)
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self.pub_rgb = self.node.create_publisher(Image, '/camera/color/image_raw', qos)

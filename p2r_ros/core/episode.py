@@ -275,6 +275,9 @@ class EpisodeScorer:
                 # object_tracker icp: the matched points of each demo object (the alignment's inliers) move as one.
                 tracker = object_tracker(tracker, np.where(used, demo.groups, -1), w, self.config,
                                          use_agent_mask=bool(self.config.agent_occlusion))
+            elif demo.groups is not None and self.config.object_tracker == 'icp':
+                warnings += (f'object_tracker is icp but this rollout\'s first frame has no depth or intrinsics: its '
+                             f'points are tracked by {tracker.name} alone; provide depth and camera_info',)
         tracker.start(frame, matched)
         self._tracker = tracker
         self._filter = None
