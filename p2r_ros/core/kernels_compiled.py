@@ -14,6 +14,8 @@ import math
 import numba as nb
 import numpy as np
 
+from p2r_ros.core import kernels
+
 _JIT = dict(cache=True, nogil=True)
 
 
@@ -197,16 +199,8 @@ def surface_at(depth: np.ndarray, K: np.ndarray, u: np.ndarray, v: np.ndarray, m
     return P, N
 
 
-@nb.njit(**_JIT)
-def rotation(w: np.ndarray) -> np.ndarray:
-    """:func:`p2r_ros.core.kernels.rotation`."""
-    theta = math.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
-    if theta < 1e-12:
-        return np.eye(3)
-    k = w / theta
-    c, s = math.cos(theta), math.sin(theta)
-    cross = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return c * np.eye(3) + (1.0 - c) * np.outer(k, k) + s * cross
+#: :func:`p2r_ros.core.kernels.rotation`, compiled (the same statements).
+rotation = nb.njit(**_JIT)(kernels.rotation)
 
 
 @nb.njit(**_JIT)
