@@ -9,6 +9,7 @@
     grid_size: 32
     tracker: "lk"
     object_tracker: "none"
+    object_model_radius: 1.0
     matcher: "sift"
     cross_view_matcher: "descriptors"
     view_warp: "auto"

@@ -107,6 +107,10 @@ SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
               '(p2r_ros.core.objtrack), in the demo and in the rollouts (which then read their depth, also for 2-D '
               'points); other points, and frames without depth, stay with the tracker. none: the tracker '
               'alone (docs/benchmark_findings.md).', choices=OBJECT_TRACKERS),
+    ParamSpec('object_model_radius', 1.0, 'object_tracker icp: an object\'s model is its surface within this many '
+              'seed-grid steps of its points in the first frame. 0.5 takes in less of what lies around a small '
+              'part and tracks the oracle\'s points better, but not the demo\'s kept points, and ranks no better '
+              '(docs/benchmark_findings.md).', low=0.1, high=4.0, unit='grid steps'),
     ParamSpec('matcher', 'sift', 'Demo-to-rollout correspondence backend (sift measured best across the '
               'appearance gap, docs/benchmark_findings.md).', choices=MATCHERS),
     ParamSpec('cross_view_matcher', 'descriptors', 'The matcher where the demo\'s camera is not the rollout\'s and '

@@ -51,8 +51,6 @@ DAMPING = 0.01
 DAMPING_FLOOR = 0.3
 #: At most this many model points per object (a regular subsample of the surface near its points).
 MAX_MODEL_POINTS = 2000
-#: The model is the surface within this many seed-grid steps of the object's points.
-RADIUS_STEPS = 1.0
 #: A rotation step larger than this (rad): the fit diverged.
 MAX_ROTATION_STEP = 0.5
 #: The depth tolerance of each iteration.
@@ -131,6 +129,11 @@ class ObjectTracker:
         self._points: np.ndarray | None = None
         #: ``(n, 3)`` camera-frame metres of the grouped points in the last frame (NaN for the others).
         self.points_3d: np.ndarray | None = None
+
+    @property
+    def models(self) -> dict[int, np.ndarray]:
+        """Each object's model: ``{group: (m, 3)}`` camera-frame points of its first frame."""
+        return {g: obj.X0 for g, obj in self._objects.items()}
 
     def _hide(self, frame: Frame) -> np.ndarray | None:
         return frame.agent_mask.astype(bool) if self.use_agent_mask and frame.agent_mask is not None else None
@@ -268,9 +271,9 @@ class ObjectTracker:
 def object_tracker(inner: PointTracker, groups: np.ndarray | None, frame_width: int, config: Any, *,
                    use_agent_mask: bool) -> PointTracker:
     """``inner`` wrapped in an :class:`ObjectTracker` where ``config.object_tracker`` is ``icp`` and some points
-    have a group; else ``inner`` itself. The model's radius is :data:`RADIUS_STEPS` of the seed grid's step."""
+    have a group; else ``inner`` itself. The model's radius is ``config.object_model_radius`` seed-grid steps."""
     if getattr(config, 'object_tracker', 'none') != 'icp' or groups is None or not (np.asarray(groups) >= 0).any():
         return inner
-    radius = int(np.ceil(RADIUS_STEPS * frame_width / config.grid_size))
+    radius = int(np.ceil(config.object_model_radius * frame_width / config.grid_size))
     return ObjectTracker(inner, groups, radius_px=radius, min_depth=config.min_depth_m, max_depth=config.max_depth_m,
                          use_agent_mask=use_agent_mask)
