@@ -90,17 +90,24 @@ class TruthTracker:
 
 
 def _selection(sel: SeedSelection, truth: Any, config: Any, stages: tuple[str, ...]) -> SeedSelection | None:
-    """``sel`` with its kept points and their tracks taken from the truth where ``stages`` say so."""
-    keep = sel.keep.copy()
+    """``sel`` with its kept points and their tracks taken from the truth where ``stages`` say so. The objects
+    (the groups that the rollout's rigid filter and object tracker use) are the selection's own, or with the true
+    selection the true bodies; 3-D tracks stay where the tracks are ours."""
+    keep, group = sel.keep.copy(), sel.group
     if 'selection' in stages:
         grid = np.arange(len(sel.seeds)) < config.grid_size ** 2
-        keep = np.isin(truth.body_at(sel.seeds), truth.moved_bodies) & grid
+        body = truth.body_at(sel.seeds)
+        keep = np.isin(body, truth.moved_bodies) & grid
+        group = np.full(len(sel.seeds), -1)
+        group[keep] = np.unique(body[keep], return_inverse=True)[1]
     if not keep.any():
         return None
     tracks, visible = sel.tracks.copy(), sel.visible.copy()
+    tracks_3d = sel.tracks_3d
     if 'demo_tracks' in stages:
         tracks[:, keep], visible[:, keep] = true_tracks(truth, sel.seeds[keep])
-    return SeedSelection(sel.seeds, tracks, visible, keep, dict(sel.counts))
+        tracks_3d = None
+    return SeedSelection(sel.seeds, tracks, visible, keep, dict(sel.counts), group=group, tracks_3d=tracks_3d)
 
 
 def evaluate_task(task_dir: str, variants: tuple[str, ...] = tuple(VARIANTS), max_demos: int = 3,
