@@ -1,5 +1,4 @@
-"""p2r-bench gap (p2r_ros.bench.gap): its 'ours' variant is the pipeline itself, and the true selection's objects
-are the true bodies."""
+"""p2r-bench gap (p2r_ros.bench.gap): its 'ours' variant is the pipeline itself."""
 
 from __future__ import annotations
 
@@ -14,7 +13,7 @@ from p2r_ros.core.demo import demo_from_selection, select_seeds
 from p2r_ros.io.bag import read_frames
 
 
-def test_ours_is_the_pipeline_and_the_true_selection_groups_by_body():
+def test_ours_is_the_pipeline():
     frames, truth = _load(BAGS / 'drawer-open-v3' / 'demo_00')
     cfg = scorer_config(point_dims='2d')
     sel = select_seeds(frames, cfg)
@@ -26,9 +25,5 @@ def test_ours_is_the_pipeline_and_the_true_selection_groups_by_body():
     assert EpisodeScorer(ours, cfg).score(rollout).rewards.tolist() == \
         EpisodeScorer(pipeline, cfg).score(rollout).rewards.tolist()
     true = _selection(sel, truth, cfg, VARIANTS['true_selection'])
-    body = truth.body_at(sel.seeds[true.keep])
-    assert np.isin(body, truth.moved_bodies).all()
-    for b in np.unique(body):  # one group a body, and one body a group
-        assert len(np.unique(true.group[true.keep][body == b])) == 1
-    assert len(np.unique(true.group[true.keep])) == len(np.unique(body))
-    assert (true.group[~true.keep] == -1).all()
+    assert np.isin(truth.body_at(sel.seeds[true.keep]), truth.moved_bodies).all()
+    assert true.group is None  # as the oracle's points

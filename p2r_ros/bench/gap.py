@@ -90,16 +90,14 @@ class TruthTracker:
 
 
 def _selection(sel: SeedSelection, truth: Any, config: Any, stages: tuple[str, ...]) -> SeedSelection | None:
-    """``sel`` with its kept points and their tracks taken from the truth where ``stages`` say so. The objects
-    (the groups that the rollout's rigid filter and object tracker use) are the selection's own, or with the true
-    selection the true bodies; 3-D tracks stay where the tracks are ours."""
+    """``sel`` with its kept points and their tracks taken from the truth where ``stages`` say so. The selection's
+    own points keep their objects (the groups that the rollout's rigid filter and object tracker use); the true
+    selection's points have none, as the oracle's; 3-D tracks stay where the tracks are ours."""
     keep, group = sel.keep.copy(), sel.group
     if 'selection' in stages:
         grid = np.arange(len(sel.seeds)) < config.grid_size ** 2
-        body = truth.body_at(sel.seeds)
-        keep = np.isin(body, truth.moved_bodies) & grid
-        group = np.full(len(sel.seeds), -1)
-        group[keep] = np.unique(body[keep], return_inverse=True)[1]
+        keep = np.isin(truth.body_at(sel.seeds), truth.moved_bodies) & grid
+        group = None
     if not keep.any():
         return None
     tracks, visible = sel.tracks.copy(), sel.visible.copy()
