@@ -256,8 +256,8 @@ NODE_PARAMETERS: tuple[ParamSpec, ...] = (
               'depth/image_raw) or compressedDepth (compressed_depth_image_transport\'s PNG, 16UC1 or 32FC1, on '
               'depth/image_raw/compressedDepth).', choices=DEPTH_TRANSPORTS, applies=NOW),
     ParamSpec('use_depth', True, 'Subscribe to depth/image_raw and pair it with colour (not with point_dims 2d, '
-              'which never reads depth, unless object_tracker is icp). agent_mask is subscribed only while agent_occlusion is on with the lk '
-              'tracker, the one user of a rollout mask.'),
+              'which never reads depth, unless object_tracker is icp). agent_mask is subscribed only while '
+              'agent_occlusion is on with the lk tracker, the one user of a rollout mask.'),
     ParamSpec('sync_tolerance_s', DEFAULT_TOLERANCE_S, 'Largest stamp difference at which depth and mask pair with a '
               'colour image.', low=0.0, high=10.0, unit='s', applies=NOW),
     ParamSpec('sync_timeout_s', 0.5, 'How long a colour image waits for its depth, mask and camera_info before it '

@@ -37,7 +37,8 @@ def main() -> None:
                 continue
             err = np.linalg.norm(tracks[:, on] - true.tracks[:, on], axis=2)
             moved = np.linalg.norm(true.tracks[-1, on] - true.tracks[0, on], axis=1)
-            path = ' '.join(f'{np.median(err[i]):.0f} ({true.visible[i, on].mean():.2f})' for i in range(0, len(frames), 8))
+            path = ' '.join(f'{np.median(err[i]):.0f} ({true.visible[i, on].mean():.2f})'
+                            for i in range(0, len(frames), 8))
             print(f'{demo_dir.name}, object_tracker {name}: {tracks.shape[1]} points, {on.sum()} on moved bodies, '
                   f'true motion {np.median(moved):.1f} px, goal error {np.median(err[-1]):.1f} px; every 8 frames: '
                   f'{path}', flush=True)

@@ -8,7 +8,7 @@ from conftest import BAGS
 from p2r_ros.bench.gap import VARIANTS, _selection
 from p2r_ros.bench.points import _load
 from p2r_ros.config import scorer_config
-from p2r_ros.core import EpisodeScorer, prepare_demo
+from p2r_ros.core import EpisodeScorer
 from p2r_ros.core.demo import demo_from_selection, select_seeds
 from p2r_ros.io.bag import read_frames
 
@@ -19,7 +19,7 @@ def test_ours_is_the_pipeline():
     sel = select_seeds(frames, cfg)
     assert sel.group is not None and (sel.group >= 0).any()  # the drawer is kept as an object
     ours = demo_from_selection(frames, _selection(sel, truth, cfg, VARIANTS['ours']), cfg, use_3d=False)
-    pipeline = prepare_demo(frames, cfg)
+    pipeline = demo_from_selection(frames, sel, cfg, use_3d=False)  # prepare_demo's, on the same selection
     np.testing.assert_array_equal(ours.groups, pipeline.groups)
     rollout = read_frames(BAGS / 'drawer-open-v3' / 'rollout_000')
     assert EpisodeScorer(ours, cfg).score(rollout).rewards.tolist() == \

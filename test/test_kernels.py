@@ -263,11 +263,12 @@ def test_a_scorer_with_the_object_tracker_compiles_the_kernels_when_it_warms_up(
 
     from conftest import BAGS
 
+    # One process, the defaults first: a scorer without the object tracker must not compile them.
     code = ('import sys; from p2r_ros.config import scorer_config; from p2r_ros.core import EpisodeScorer, kernels; '
-            'from p2r_ros.io.demo_source import load_demo; '
-            'cfg = scorer_config(object_tracker=sys.argv[2]); demo = load_demo(sys.argv[1], cfg); '
-            'assert demo.groups is not None; EpisodeScorer(demo, cfg).warm_up(); print(kernels.compiled())')
+            'from p2r_ros.io.demo_source import load_demo; demo = load_demo(sys.argv[1], scorer_config()); '
+            'assert demo.groups is not None\n'
+            'for name in ("none", "icp"):\n'
+            '    EpisodeScorer(demo, scorer_config(object_tracker=name)).warm_up(); print(kernels.compiled())')
     demo = str(BAGS / 'drawer-open-v3' / 'demo_00')
-    for name, want in (('none', 'False'), ('icp', 'True')):
-        out = subprocess.run([sys.executable, '-c', code, demo, name], capture_output=True, text=True, timeout=300)
-        assert out.returncode == 0 and out.stdout.split() == [want], out.stdout + out.stderr
+    out = subprocess.run([sys.executable, '-c', code, demo], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and out.stdout.split() == ['False', 'True'], out.stdout + out.stderr

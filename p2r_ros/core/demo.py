@@ -20,7 +20,7 @@ import numpy as np
 from p2r_ros import __version__
 from p2r_ros.config import config_to_dict
 from p2r_ros.core.geometry import fill_nan_over_time, lift_points, valid_depth_fraction
-from p2r_ros.core.objtrack import object_tracker
+from p2r_ros.core.objtrack import object_tracker, tracks_objects
 from p2r_ros.core.track import dilate_mask, make_tracker, mask_at, sample_image, to_gray, track_sequence
 from p2r_ros.core.types import DemoTracks, Frame
 from p2r_ros.errors import DemoError, InputError
@@ -371,7 +371,7 @@ def select_seeds(frames: Sequence[Frame], config: Any) -> SeedSelection:
 def _objects_tracked(frames: Sequence[Frame], sel: SeedSelection, config: Any) -> SeedSelection:
     """``sel`` with its kept points' tracks, visibility and 3-D tracks from their objects' rigid motions in the
     depth (:class:`p2r_ros.core.objtrack.ObjectTracker`) where ``object_tracker`` is ``icp``; else ``sel``."""
-    if config.object_tracker != 'icp' or sel.group is None:
+    if not tracks_objects(config, sel.group):
         return sel
     idx = np.flatnonzero(sel.keep & (sel.group >= 0))
     if not len(idx):

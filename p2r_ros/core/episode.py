@@ -20,7 +20,7 @@ import numpy as np
 from p2r_ros.core import kernels
 from p2r_ros.core.align import Alignment, fit_alignment, resolve_alignment
 from p2r_ros.core.geometry import lift_points, project_points, valid_depth_fraction
-from p2r_ros.core.objtrack import object_tracker
+from p2r_ros.core.objtrack import object_tracker, tracks_objects
 from p2r_ros.core.rigid import RigidFilter
 from p2r_ros.core.match import MatchResult, PointMatcher, make_matcher
 from p2r_ros.core.reward import RunningSum, make_reward
@@ -81,7 +81,7 @@ class EpisodeScorer:
         frame (its features, when they keep any). With ``object_tracker: icp``, switch the process to the compiled
         kernels (:func:`p2r_ros.core.kernels.use_compiled`): numpy's fit costs about 60 ms a frame at 640x480, the
         compiled one about 10 (docs/performance.md)."""
-        if self.config.object_tracker == 'icp' and self.demo.groups is not None:
+        if tracks_objects(self.config, self.demo.groups):
             kernels.use_compiled()
         cross = self.cross_view_matcher()[0] if cross_view else self.matcher
         for matcher in (self.matcher,) if cross is self.matcher else (self.matcher, cross):
@@ -275,7 +275,7 @@ class EpisodeScorer:
                 # object_tracker icp: the matched points of each demo object (the alignment's inliers) move as one.
                 tracker = object_tracker(tracker, np.where(used, demo.groups, -1), w, self.config,
                                          use_agent_mask=bool(self.config.agent_occlusion))
-            elif demo.groups is not None and self.config.object_tracker == 'icp':
+            elif tracks_objects(self.config, demo.groups):
                 warnings += (f'object_tracker is icp but this rollout\'s first frame has no depth or intrinsics: its '
                              f'points are tracked by {tracker.name} alone; provide depth and camera_info',)
         tracker.start(frame, matched)

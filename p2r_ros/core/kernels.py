@@ -190,7 +190,8 @@ def icp_fit(X0: np.ndarray, N0: np.ndarray, depth: np.ndarray, hide: np.ndarray,
         fin = ~np.isnan(Y[:, 2]) & ~np.isnan(n[:, 0])
         with np.errstate(invalid='ignore'):
             dz = Y[:, 2] - Xp[:, 2]
-            pair = fin & (np.abs(dz) < tol) & (n[:, 0] * Np[:, 0] + n[:, 1] * Np[:, 1] + n[:, 2] * Np[:, 2] > min_cosine)
+            cosine = n[:, 0] * Np[:, 0] + n[:, 1] * Np[:, 1] + n[:, 2] * Np[:, 2]
+            pair = fin & (np.abs(dz) < tol) & (cosine > min_cosine)
             if it == iterations:
                 facing = Np[:, 0] * Xp[:, 0] + Np[:, 1] * Xp[:, 1] + Np[:, 2] * Xp[:, 2] < 0
                 through = fin & facing & (dz > tol)

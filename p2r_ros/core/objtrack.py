@@ -268,11 +268,17 @@ class ObjectTracker:
         return R, t, score
 
 
+def tracks_objects(config: Any, groups: np.ndarray | None) -> bool:
+    """Whether ``config`` asks for the object tracker (``object_tracker: icp``) and some point has a group."""
+    return getattr(config, 'object_tracker', 'none') == 'icp' and groups is not None and \
+        bool((np.asarray(groups) >= 0).any())
+
+
 def object_tracker(inner: PointTracker, groups: np.ndarray | None, frame_width: int, config: Any, *,
                    use_agent_mask: bool) -> PointTracker:
-    """``inner`` wrapped in an :class:`ObjectTracker` where ``config.object_tracker`` is ``icp`` and some points
-    have a group; else ``inner`` itself. The model's radius is ``config.object_model_radius`` seed-grid steps."""
-    if getattr(config, 'object_tracker', 'none') != 'icp' or groups is None or not (np.asarray(groups) >= 0).any():
+    """``inner`` wrapped in an :class:`ObjectTracker` where :func:`tracks_objects`; else ``inner`` itself. The
+    model's radius is ``config.object_model_radius`` seed-grid steps."""
+    if not tracks_objects(config, groups):
         return inner
     radius = int(np.ceil(config.object_model_radius * frame_width / config.grid_size))
     return ObjectTracker(inner, groups, radius_px=radius, min_depth=config.min_depth_m, max_depth=config.max_depth_m,
