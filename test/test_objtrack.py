@@ -124,6 +124,60 @@ def test_the_reward_ranks_how_far_the_door_opened():
     assert np.ptp(returns['none']) < 0.01 * abs(np.mean(returns['none'])), returns
 
 
+class _Inner:
+    """Lucas-Kanade, with its points reported hidden after ``blind_after`` steps, and its corrections recorded."""
+
+    name = 'lk-spy'
+    latency_frames = 0
+
+    def __init__(self, blind_after: int = 10**9):
+        self.lk, self.blind_after, self.steps, self.corrected = make_tracker(scorer_config()), blind_after, 0, []
+
+    def start(self, frame, points):
+        self.lk.start(frame, points)
+
+    def step(self, frame):
+        s = self.lk.step(frame)
+        self.steps += 1
+        return s if self.steps <= self.blind_after else type(s)(s.points, np.zeros_like(s.visible))
+
+    def correct(self, which, points):
+        self.corrected.append(np.asarray(which).tolist())
+
+
+def test_a_point_is_hidden_where_its_object_is_no_longer_seen():
+    """The door goes, the camera sees the wall 0.2 m behind it, and the point tracker loses its points: the fit
+    finds nothing within its tolerance and holds the door, and the held points are hidden, although nothing
+    nearer covers them."""
+    from synthetic import DOOR_WALL_Z
+
+    frames, _ = door_episode(0.0, n=8, bar=False)
+    pts, _ = _door_points()
+    gone = [type(f)(rgb=f.rgb, depth=np.full_like(f.depth, DOOR_WALL_Z), K=f.K, stamp_ns=f.stamp_ns)
+            for f in frames[4:]]
+    tracker = ObjectTracker(_Inner(blind_after=3), np.zeros(len(pts), int), radius_px=6, min_depth=0.1,
+                            max_depth=4.0)
+    tracks, visible = track_sequence(tracker, frames[:4] + gone, pts)
+    assert visible[1:4].all()
+    np.testing.assert_allclose(tracks[-1], tracks[3], atol=1e-4)
+    assert not visible[4:].any()
+
+
+def test_a_correction_moves_the_free_points_and_leaves_a_fitted_objects_to_its_fit():
+    """A rigid filter's correction reaches the inner tracker for the points of no object, not for those of an
+    object the fit moves."""
+    frames, _ = door_episode(0.0, n=3, bar=False)
+    pts, _ = _door_points()
+    groups = np.zeros(len(pts), int)
+    groups[:3] = -1
+    inner = _Inner()
+    tracker = ObjectTracker(inner, groups, radius_px=6, min_depth=0.1, max_depth=4.0)
+    tracker.start(frames[0], pts)
+    tracker.step(frames[1])
+    tracker.correct(np.arange(6), pts[:6] + 1.0)
+    assert inner.corrected == [[0, 1, 2]]
+
+
 def test_the_compiled_fit_is_numpys_and_is_compiled_ahead():
     """Offline scoring's numba fit gives numpy's tracks (to 1e-4 px), and warm_up compiled every type that the
     tracker passes it (a read-only depth view as the node's, an agent mask): none is compiled mid-episode."""

@@ -7,7 +7,8 @@ whatever its texture. :class:`ObjectTracker` therefore tracks each group as one 
 surface near its points in the first frame is the model, and each new frame's depth image is fitted to it by
 point-to-plane ICP with projective association (each model point is compared with the surface the camera sees
 where the model point projects, as in KinectFusion). The group's points follow that motion; a point is hidden
-where the camera sees something nearer than it (the arm in front) or where its surface faces away.
+where the camera sees something nearer than it (the arm in front), where its surface faces away, and where the
+camera sees only farther surfaces around its pixel (the object is not where the fit put it).
 
 - Association: a model point and the observed surface at its pixel pair up where their depths agree within a
   tolerance that shrinks from :data:`COARSE_TOLERANCE_M` to :data:`FINE_TOLERANCE_M` over the iterations
@@ -53,6 +54,9 @@ DAMPING_FLOOR = 0.3
 MAX_MODEL_POINTS = 2000
 #: A rotation step larger than this (rad): the fit diverged.
 MAX_ROTATION_STEP = 0.5
+#: A point is seen only where the camera sees a surface within this depth (m) of it at its pixel or one beside
+#: it: where it sees something farther, the point is not there (its object has moved on from a lost fit).
+PRESENT_TOLERANCE_M = 3 * FINE_TOLERANCE_M
 #: The depth tolerance of each iteration.
 _TOLERANCES = np.geomspace(COARSE_TOLERANCE_M, FINE_TOLERANCE_M, ITERATIONS)
 _NO_MASK = np.zeros((0, 0), bool)
@@ -174,10 +178,16 @@ class ObjectTracker:
             self.points_3d[members] = q
 
     def correct(self, which: np.ndarray, points: np.ndarray) -> None:
-        """Move points ``which`` to ``points`` for the inner tracker (an object's points follow its pose)."""
+        """Move points ``which`` to ``points`` for the inner tracker, except those of a fitted object: they follow
+        its pose, which the fit alone moves (a rigid filter that holds an object the fit says is hidden would
+        otherwise pull the inner tracker's start, and so the next fit, back to where it held it)."""
         correct = getattr(self.inner, 'correct', None)
-        if correct is not None:
-            correct(which, points)
+        if correct is None:
+            return
+        which = np.asarray(which, int)
+        free = ~np.isin(self.groups[which], list(self._objects))
+        if free.any():
+            correct(which[free], np.asarray(points)[free])
 
     def step(self, frame: Frame) -> TrackStep:
         if self._points is None:
@@ -208,16 +218,32 @@ class ObjectTracker:
 
     def _seen(self, frame: Frame, X: np.ndarray, uv: np.ndarray, normals: np.ndarray,
               hide: np.ndarray | None) -> np.ndarray:
-        """Visible: in the image, facing the camera, not on the agent (``hide``), and nothing seen nearer."""
+        """Visible: in the image, facing the camera, not on the agent (``hide``), nothing seen nearer, and the
+        surface seen there (:meth:`_absent`)."""
         h, w = frame.size
         with np.errstate(invalid='ignore'):
             inside = np.isfinite(uv).all(axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) \
                 & (uv[:, 1] <= h - 1)
-        z = sample_image(frame.depth, np.nan_to_num(uv)).astype(np.float64)
+        at = np.nan_to_num(uv)
+        z = sample_image(frame.depth, at).astype(np.float64)
         with np.errstate(invalid='ignore'):
             covered = np.isfinite(z) & (z > 0) & (z < X[:, 2] - FINE_TOLERANCE_M)
             facing = ~((normals * X).sum(axis=1) > 0)  # NaN normals (a depth edge) count as facing
-        return inside & ~covered & facing & ~mask_at(hide, uv)
+        return inside & ~covered & facing & ~self._absent(frame.depth, at, X[:, 2]) & ~mask_at(hide, uv)
+
+    @staticmethod
+    def _absent(depth: np.ndarray, uv: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """Where the camera sees valid depth at or beside each pixel (3x3) but none of it within
+        :data:`PRESENT_TOLERANCE_M` of the point's depth ``z`` (no depth there at all says nothing)."""
+        seen_any, present = np.zeros(len(uv), bool), np.zeros(len(uv), bool)
+        for du in (-1.0, 0.0, 1.0):
+            for dv in (-1.0, 0.0, 1.0):
+                seen = sample_image(depth, uv + np.array([du, dv], np.float32)).astype(np.float64)
+                with np.errstate(invalid='ignore'):
+                    valid = np.isfinite(seen) & (seen > 0)
+                    seen_any |= valid
+                    present |= valid & (np.abs(seen - z) <= PRESENT_TOLERANCE_M)
+        return seen_any & ~present
 
     def _inner_motion(self, obj: _Object, frame: Frame, points: np.ndarray,
                       visible: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
