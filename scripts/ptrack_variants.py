@@ -24,11 +24,12 @@ def main() -> None:
     random.Random(0).shuffle(paths)
     lk = scorer_config({})
     variants = {
-        'lk': lambda: make_tracker(lk),
-        'ptrack (lk motion, template follows)': lambda: PtrackTracker(net, header, update_template=True),
-        'ptrack (lk motion, query template only)': lambda: PtrackTracker(net, header),
-        'ptrack (net motion, template follows)': lambda: PtrackTracker(net, header, motion='net', update_template=True),
-        'ptrack (net motion, query template only)': lambda: PtrackTracker(net, header, motion='net'),
+        'lk': lambda *_: make_tracker(lk),
+        'ptrack (lk motion, template follows)': lambda *_: PtrackTracker(net, header, update_template=True),
+        'ptrack (lk motion, query template only)': lambda *_: PtrackTracker(net, header),
+        'ptrack (net motion, template follows)':
+            lambda *_: PtrackTracker(net, header, motion='net', update_template=True),
+        'ptrack (net motion, query template only)': lambda *_: PtrackTracker(net, header, motion='net'),
     }
     for name, m in evaluate_clips(variants, paths[:n]).items():
         print(name, {k: round(v, 3) for k, v in m.items()})

@@ -144,7 +144,7 @@ def test_the_shipped_tracker_lets_go_under_an_occluder_and_finds_the_point_again
 
 @pytest.mark.slow
 def test_true_tracks_agree_with_the_renderer_on_a_box_moved_by_a_known_displacement():
-    from p2r_ros.sim.trackdata import in_fresh_process, render_plan
+    from p2r_ros.sim.trackdata import clip_from_truth, in_fresh_process, render_plan
 
     xml = """<mujoco><visual><map znear="0.01" zfar="20"/></visual>
       <worldbody><light directional="true" dir="0 0 -1"/><geom type="plane" size="1 1 0.1" rgba="0.3 0.5 0.3 1"/>
@@ -170,6 +170,20 @@ def test_true_tracks_agree_with_the_renderer_on_a_box_moved_by_a_known_displacem
            .mean(axis=0)[::-1] for t in range(2)]
     np.testing.assert_allclose(top[1] - top[0], [expected, 0.0], atol=0.5)
     assert np.abs(rgb[1].astype(int) - rgb[0].astype(int)).max() > 50
+    # A clip cut from it, cropped, keeps the depth, the intrinsics of its crop and each query's body: the box
+    # top's queries, lifted through them, lie on the top face (centred on the optical axis, 0.9 m away; the
+    # uncropped intrinsics would move them by the crop's offset).
+    clip = clip_from_truth(rgb, truth, 0, 2, np.random.default_rng(0), crop=64)
+    assert clip['rgb'].shape[1:3] == clip['depth'].shape[1:] == (64, 64)
+    on_box = clip['body'] == box
+    assert on_box.sum() >= 5 and list(clip['moved_bodies']) == [box]
+    u, v = clip['tracks'][0, on_box].T
+    z = clip['depth'][0][np.rint(v).astype(int), np.rint(u).astype(int)]
+    Kc = clip['K']
+    x, y = (u - Kc[0, 2]) * z / Kc[0, 0], (v - Kc[1, 2]) * z / Kc[1, 1]
+    top_face = np.abs(z - 0.9) < 0.005
+    assert top_face.sum() >= 3
+    assert np.abs(x[top_face]).max() <= 0.056 and np.abs(y[top_face]).max() <= 0.056  # half a pixel: 3 mm
 
 
 @pytest.mark.slow
@@ -182,6 +196,31 @@ def test_a_randomized_clip_has_true_tracks_visible_in_its_query_frame(tmp_path):
     assert clip['rgb'].shape == (6, 128, 128, 3)
     assert clip['visible'][0].all() and np.isfinite(clip['tracks']).all()
     assert (~clip['visible']).any()  # the arm or another object hides some points
+    n = clip['tracks'].shape[1]
+    assert clip['depth'].shape == (6, 128, 128) and clip['K'].shape == (3, 3) and clip['body'].shape == (n,)
+    assert (clip['body'] >= 0).all() and np.isin(clip['body'], clip['moved_bodies']).any()
+    # The TAP-Vid figures of the oracle's points (on the moved bodies), by Lucas-Kanade and the object tracker
+    # over it in the clip's depth; a clip written without depth and bodies is left out of them.
+    from p2r_ros.bench.points import oracle_tracker
+    from p2r_ros.config import scorer_config
+    from p2r_ros.core.objtrack import ObjectTracker
+    from p2r_ros.core.track import make_tracker
+    from p2r_ros.train.tracker import evaluate_clips
+
+    icp = scorer_config(object_tracker='icp')
+    made = []
+
+    def objects(bodies, size):
+        made.append(oracle_tracker(make_tracker(icp), bodies, size[1], icp, masks=False))
+        return made[-1]
+
+    old = tmp_path / 'old.npz'
+    np.savez(old, **{k: clip[k] for k in ('rgb', 'tracks', 'visible', 'kind')})
+    got = evaluate_clips({'lk': lambda *_: make_tracker(scorer_config()), 'icp': objects}, [tmp_path / 'c.npz', old],
+                         on='moved')
+    assert set(got) == {'lk', 'icp'} and got['icp']['clips'] == 1
+    assert isinstance(made[0], ObjectTracker) and made[0].models
+    assert all(0.0 <= v <= 1.0 for m in got.values() for k, v in m.items() if k != 'clips')
 
 
 def test_only_allowed_tasks_reach_a_model():

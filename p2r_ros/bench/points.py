@@ -128,7 +128,7 @@ def evaluate_demo(demo_path: Path, rollout_paths: list[Path], config: Any) -> di
 
     if config.object_tracker == 'icp' and on_moved.any():
         # The oracle's points tracked by the object tracker too, grouped by their true bodies.
-        oracle = tap(on_moved, *track_sequence(_oracle_tracker(_demo_tracker(config), seed_body[on_moved], size[1],
+        oracle = tap(on_moved, *track_sequence(oracle_tracker(_demo_tracker(config), seed_body[on_moved], size[1],
                                                                config, masks=True), frames, sel.seeds[on_moved]))
     else:
         oracle = tap(on_moved)
@@ -160,7 +160,7 @@ def evaluate_demo(demo_path: Path, rollout_paths: list[Path], config: Any) -> di
                 r['match_oracle'] = _match_accuracy(np.asarray(om), ouv, ovis)
                 start = ouv[ovis].astype(np.float32)
                 if len(start):
-                    tracker = _oracle_tracker(make_tracker(config), np.asarray(seed_body[on_moved])[ovis],
+                    tracker = oracle_tracker(make_tracker(config), np.asarray(seed_body[on_moved])[ovis],
                                               rframes[0].size[1], config, masks=False)
                     otracks, ovisible = track_sequence(tracker, rframes, start)
                     otrue = rtruth.tracks(start)
@@ -172,7 +172,7 @@ def evaluate_demo(demo_path: Path, rollout_paths: list[Path], config: Any) -> di
     return out
 
 
-def _oracle_tracker(inner: Any, bodies: np.ndarray, width: int, config: Any, *, masks: bool) -> Any:
+def oracle_tracker(inner: Any, bodies: np.ndarray, width: int, config: Any, *, masks: bool) -> Any:
     """The tracker of the oracle's points: ``inner``, each true body's points one object where ``object_tracker``
     is ``icp`` (:func:`p2r_ros.core.objtrack.object_tracker`)."""
     groups = np.unique(bodies, return_inverse=True)[1]

@@ -345,6 +345,7 @@ def clip_from_truth(rgb: np.ndarray, truth: Any, start: int, frames: int,
     tt = sub.tracks(q)
     keep = tt.visible[0] & np.isfinite(tt.tracks).all(axis=(0, 2))
     tracks, vis, images = tt.tracks[:, keep], tt.visible[:, keep], rgb[start:start + frames]
+    body, depth, K = np.asarray(tt.body)[keep], sub.depth, np.array(truth.K, np.float64)
     if crop is not None and (images.shape[1] > crop or images.shape[2] > crop):
         h, w = images.shape[1:3]
         # Centred near the agent and the moving bodies (where the tracking is hard), with some jitter.
@@ -353,15 +354,19 @@ def clip_from_truth(rgb: np.ndarray, truth: Any, start: int, frames: int,
         cy, cx = (np.median(ys), np.median(xs)) if len(xs) else (h / 2, w / 2)
         y0 = int(np.clip(cy - crop / 2 + rng.normal(0, crop / 6), 0, h - crop))
         x0 = int(np.clip(cx - crop / 2 + rng.normal(0, crop / 6), 0, w - crop))
-        images = images[:, y0:y0 + crop, x0:x0 + crop]
+        images, depth = images[:, y0:y0 + crop, x0:x0 + crop], depth[:, y0:y0 + crop, x0:x0 + crop]
+        K[0, 2] -= x0
+        K[1, 2] -= y0
         tracks = tracks - np.array([x0, y0])
         inside = (tracks >= 0).all(-1) & (tracks[..., 0] <= crop - 1) & (tracks[..., 1] <= crop - 1)
         vis = vis & inside
         ok = vis[0]
-        tracks, vis = tracks[:, ok], vis[:, ok]
+        tracks, vis, body = tracks[:, ok], vis[:, ok], body[ok]
     if tracks.shape[1] == 0:
         return None
-    return {'rgb': np.ascontiguousarray(images), 'tracks': tracks.astype(np.float32), 'visible': vis}
+    return {'rgb': np.ascontiguousarray(images), 'tracks': tracks.astype(np.float32), 'visible': vis,
+            'depth': np.ascontiguousarray(depth, np.float32), 'K': K, 'body': body.astype(np.int32),
+            'moved_bodies': np.array(sub.moved_bodies, np.int32), 'agent_bodies': np.array(sub.agent_bodies, np.int32)}
 
 
 def _write_clip(path: Path, clip: dict[str, np.ndarray], kind: str) -> None:
@@ -513,10 +518,12 @@ def in_fresh_process(fn: Callable[..., Any], *args: Any) -> Any:
         return pool.submit(fn, *args).result()
 
 
-def load_clip(path: str | Path) -> dict[str, np.ndarray]:
-    """A clip written by this module: ``rgb``, ``tracks``, ``visible`` and ``kind``."""
+def load_clip(path: str | Path, keys: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+    """A clip written by this module: ``rgb (T, H, W, 3)``, ``tracks (T, n, 2)``, ``visible (T, n)`` and ``kind``;
+    in clips written since they were added, also ``depth (T, H, W)`` metres, the intrinsics ``K``, each point's
+    true ``body`` and the scene's ``moved_bodies`` and ``agent_bodies``. ``keys``: only these (those it has)."""
     with np.load(path) as z:
-        return {k: z[k] for k in z.files}
+        return {k: z[k] for k in z.files if keys is None or k in keys}
 
 
 def index_clips(folder: str | Path) -> list[Path]:

@@ -36,7 +36,7 @@ class ClipSet:
         kinds: dict[str, int] = {}
         for p in paths:
             try:
-                c = load_clip(p)
+                c = load_clip(p, keys=('rgb', 'tracks', 'visible', 'kind'))  # not the depth: memory
             except Exception as err:  # a clip cut short by a killed generator: skip it, say so
                 log(f'skipping {p}: {type(err).__name__}: {err}')
                 continue
@@ -245,23 +245,47 @@ def train(clips: ClipSet, *, iters: int, batch: int = 8, targets: int = 5, point
     return net.eval(), report
 
 
-def evaluate_clips(trackers: Mapping[str, Callable[[], Any]], paths: Sequence[Path]) -> dict[str, dict[str, float]]:
-    """TAP-Vid metrics (means over the clips) of each tracker, ``{name: make a new tracker}``, on held-out clips,
-    each clip read once and queried at its first frame."""
+def evaluate_clips(trackers: Mapping[str, Callable[[np.ndarray, tuple[int, int]], Any]], paths: Sequence[Path], *,
+                   on: str = 'all') -> dict[str, dict[str, float]]:
+    """TAP-Vid metrics (means over the clips, and how many) of each tracker on held-out clips, each clip read
+    once and queried at its first frame. ``trackers``: ``{name: make(bodies, (h, w))}``, a new tracker given each
+    query's true body and the image size.
+
+    ``on``: ``'all'`` the clip's queries; ``'moved'`` those on the bodies the scene moves (not the agent), the
+    oracle's points (clips written before they held depth and bodies are skipped). Frames carry the clip's depth
+    and intrinsics where it has them."""
     from p2r_ros.bench.metrics import tapvid_metrics
     from p2r_ros.core.track import track_sequence
     from p2r_ros.core.types import Frame
     from p2r_ros.sim.trackdata import load_clip
 
+    if on not in ('all', 'moved'):
+        raise ValueError(f"on must be 'all' or 'moved', not {on!r}")
     rows: dict[str, list[dict[str, float]]] = {name: [] for name in trackers}
     for p in paths:
         c = load_clip(p)
-        frames = [Frame(rgb=np.ascontiguousarray(im), stamp_ns=i) for i, im in enumerate(c['rgb'])]
+        if on == 'moved':
+            if 'body' not in c:
+                continue
+            q = np.isin(c['body'], c['moved_bodies']) & ~np.isin(c['body'], c['agent_bodies'])
+        else:
+            q = np.ones(c['tracks'].shape[1], bool)
+        if not q.any():
+            continue
+        tracks, visible = c['tracks'][:, q], c['visible'][:, q]
+        bodies = c['body'][q] if 'body' in c else np.full(int(q.sum()), -1, np.int32)
+        depth = c.get('depth')
+        frames = [Frame(rgb=np.ascontiguousarray(im), stamp_ns=i,
+                        depth=None if depth is None else depth[i], K=None if depth is None else c['K'])
+                  for i, im in enumerate(c['rgb'])]
         for name, make in trackers.items():
-            pred, pv = track_sequence(make(), frames, c['tracks'][0])
-            rows[name].append(tapvid_metrics(pred, pv, c['tracks'], c['visible'], c['rgb'].shape[1:3]))
-    return {k: {m: float(np.nanmean([r[m] for r in v])) for m in ('delta_avg', 'occlusion_accuracy', 'average_jaccard')}
-            for k, v in rows.items() if v}
+            pred, pv = track_sequence(make(bodies, c['rgb'].shape[1:3]), frames, tracks[0])
+            rows[name].append(tapvid_metrics(pred, pv, tracks, visible, c['rgb'].shape[1:3]))
+    out = {k: {m: float(np.nanmean([r[m] for r in v])) for m in ('delta_avg', 'occlusion_accuracy', 'average_jaccard')}
+           for k, v in rows.items() if v}
+    for k, v in out.items():
+        v['clips'] = len(rows[k])
+    return out
 
 
 def train_from_clips(data: Sequence[str | Path], out: str | Path, *, val: Sequence[str | Path] = (),
@@ -292,8 +316,8 @@ def train_from_clips(data: Sequence[str | Path], out: str | Path, *, val: Sequen
         from p2r_ros.core.track import make_tracker
 
         lk_config = scorer_config({})
-        report['validation'] = evaluate_clips({'ptrack': lambda: PtrackTracker(net, header),
-                                               'lk': lambda: make_tracker(lk_config)}, val_paths)
+        report['validation'] = evaluate_clips({'ptrack': lambda *_: PtrackTracker(net, header),
+                                               'lk': lambda *_: make_tracker(lk_config)}, val_paths)
         report['validation']['clips'] = len(val_paths)
         log(f'validation on {len(val_paths)} clips ({time.time() - t:.0f} s): {json.dumps(report["validation"])}')
     Path(str(out) + '.json').write_text(json.dumps(report, indent=1))
