@@ -56,7 +56,9 @@ def test_cli_refuses_bad_input_in_one_line(tmp_path, capsys):
             (sim_main, ['record', '--task', 'drawer-open-v3', '--params', '{', '--out', str(tmp_path / 'y')],
              '--params is not valid JSON'),
             (play_main, [str(tmp_path / 'missing')], 'does not exist'),
-            (bench_main, ['throughput', '--data', str(tmp_path), '--set', 'grid_size=1000'], 'must be <= 100')):
+            (bench_main, ['throughput', '--data', str(tmp_path), '--set', 'grid_size=1000'], 'must be <= 100'),
+            (bench_main, ['throughput', '--data', str(tmp_path), '--task', 'drawer-open-v3'],
+             'no task folder drawer-open-v3 under')):
         assert main(argv) == 2, argv
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and says in err[0], err

@@ -204,6 +204,8 @@ def main(argv: list[str] | None = None) -> int:
     th = sub.add_parser('throughput', help='offline rescoring fps vs the decode-only floor')
     th.add_argument('--data', default='.cache/bench/tierA')
     th.add_argument('--max-bags', type=int, default=24)
+    th.add_argument('--task', default=None, help="the task folder under --data (default: the first), e.g. "
+                    "drawer-open-v3, whose demo keeps an object for object_tracker: icp to track")
     th.add_argument('--repeats', type=int, default=3, help='runs of each measurement (each is reported)')
     th.add_argument('--json', default=None)
     add_config_flags(th)
@@ -356,7 +358,7 @@ def main(argv: list[str] | None = None) -> int:
 
     t0 = time.time()
     res = run_tp(Path(args.data), Path('.cache/bench'), max_bags=args.max_bags, repeats=args.repeats,
-                 config=configs_from(args)[0])
+                 config=configs_from(args)[0], task=args.task)
     res['seconds'] = time.time() - t0
     return _print_results(res, args.json)
 

@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from p2r_ros.config import config_to_dict, scorer_config
+from p2r_ros.errors import InputError
 from p2r_ros.rescore import RescoreJob, run_local, worker_pool
 
 
@@ -75,9 +76,11 @@ def rescoring(bags: list[Path], demo_npz: Path, workers: int, config: Any = None
         return n, time.perf_counter() - t0, start_s
 
 
-def run(data: Path, out_dir: Path, *, max_bags: int = 24, repeats: int = 3, config: Any = None) -> dict[str, Any]:
+def run(data: Path, out_dir: Path, *, max_bags: int = 24, repeats: int = 3, config: Any = None,
+        task: str | None = None) -> dict[str, Any]:
     """Floor (on 1 and 2 processes), rescoring on 1 and 2 workers, on up to ``max_bags`` rollouts of one task of
-    ``data`` (``config``: the ScorerConfig to rescore with; the defaults when None).
+    ``data``: ``task`` (a folder name), or the first (``config``: the ScorerConfig to rescore with; the defaults
+    when None).
 
     Each repeat measures all four in turn, and its ratios compare figures measured minutes apart at most; every
     repeat is reported (``runs``), with the median of each figure over the repeats.
@@ -86,10 +89,16 @@ def run(data: Path, out_dir: Path, *, max_bags: int = 24, repeats: int = 3, conf
     from p2r_ros.io.demo_source import load_demo
 
     config = scorer_config() if config is None else config
-    task = sorted(p for p in data.iterdir() if p.is_dir())[0]
-    bags = sorted(task.glob('rollout_*'))[:max_bags]
+    tasks = sorted(p for p in data.iterdir() if p.is_dir()) if data.is_dir() else []
+    if task is not None:
+        tasks = [p for p in tasks if p.name == task]
+    if not tasks:
+        raise InputError(f'no task folder {task + " " if task else ""}under {data}; record one with p2r-sim dataset, '
+                         'or pass --data and --task of one that exists')
+    folder = tasks[0]
+    bags = sorted(folder.glob('rollout_*'))[:max_bags]
     out_dir.mkdir(parents=True, exist_ok=True)
-    demo_npz = save_demo(load_demo(task / 'demo_00', config), out_dir / 'throughput_demo.npz')
+    demo_npz = save_demo(load_demo(folder / 'demo_00', config), out_dir / 'throughput_demo.npz')
     runs: list[dict[str, float]] = []
     frames = 0
     for _ in range(repeats):
@@ -108,5 +117,5 @@ def run(data: Path, out_dir: Path, *, max_bags: int = 24, repeats: int = 3, conf
         run_['floor_scaling_2_workers'] = run_['decode_only_2_workers_fps'] / run_['decode_only_fps']
         runs.append(run_)
     median = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
-    return {'task': task.name, 'bags': len(bags), 'frames': frames, 'repeats': repeats, 'runs': runs,
+    return {'task': folder.name, 'bags': len(bags), 'frames': frames, 'repeats': repeats, 'runs': runs,
             'median': median, 'config': config_to_dict(config)}
