@@ -10,6 +10,7 @@
     tracker: "lk"
     object_tracker: "none"
     object_model_radius: 1.0
+    object_model_margin: 4.0
     matcher: "sift"
     cross_view_matcher: "descriptors"
     view_warp: "auto"

@@ -178,6 +178,25 @@ def test_a_correction_moves_the_free_points_and_leaves_a_fitted_objects_to_its_f
     assert inner.corrected == [[0, 1, 2]]
 
 
+def test_the_model_stays_near_the_hull_of_its_points_where_the_margin_asks():
+    """object_model_margin keeps an object's model within that many grid steps of its points' convex hull (the
+    cabinet around a drawer's front is left out); at or above the radius it adds nothing."""
+    from p2r_ros.core.objtrack import hull_around
+
+    tri = np.array([[10.0, 10.0], [30.0, 10.0], [10.0, 30.0]])
+    inside = hull_around(tri, (40, 40), 0)
+    assert inside[12, 12] and inside[10, 20] and not inside[28, 28] and not inside[5, 5]
+    wider = hull_around(tri, (40, 40), 4)
+    assert wider[6, 20] and not wider[4, 20] and (wider >= inside).all()
+    assert not hull_around(np.full((2, 2), np.nan), (40, 40), 3).any()
+    pts, _ = _door_points()
+    groups = np.zeros(len(pts), int)
+    cfg = scorer_config(object_tracker='icp', grid_size=16, object_model_radius=1.0)
+    assert object_tracker(make_tracker(cfg), groups, 128, cfg, use_agent_mask=False).hull_margin is None
+    cfg = scorer_config(object_tracker='icp', grid_size=16, object_model_radius=1.0, object_model_margin=0.5)
+    assert object_tracker(make_tracker(cfg), groups, 128, cfg, use_agent_mask=False).hull_margin == 4
+
+
 def test_the_compiled_fit_is_numpys_and_is_compiled_ahead():
     """Offline scoring's numba fit gives numpy's tracks (to 1e-4 px), and warm_up compiled every type that the
     tracker passes it (a read-only depth view as the node's, an agent mask): none is compiled mid-episode."""

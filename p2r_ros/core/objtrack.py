@@ -95,6 +95,21 @@ def region_near(points: np.ndarray, depth: np.ndarray, radius: int, *, tolerance
     return out
 
 
+def hull_around(points: np.ndarray, shape: tuple[int, int], margin: int) -> np.ndarray:
+    """``(H, W) bool``: the pixels within ``margin`` of the convex hull of ``(n, 2)`` pixel points."""
+    import cv2
+
+    mask = np.zeros(shape, np.uint8)
+    pts = np.asarray(points, np.float64)
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    if len(pts) == 0:
+        return mask.astype(bool)
+    cv2.fillConvexPoly(mask, cv2.convexHull(np.rint(pts).astype(np.int32)), 1)
+    if margin > 0:
+        mask = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin + 1, 2 * margin + 1)))
+    return mask.astype(bool)
+
+
 class _Object:
     """One rigid object's model (surface points and normals in the first frame) and pose."""
 
@@ -112,7 +127,9 @@ class ObjectTracker:
     Args:
         inner: the point tracker for the points without a group, and for every point in frames without depth.
         groups: ``(n,) int`` the object of each point given to :meth:`start` (-1: none).
-        radius_px: the model is the object's surface within this of its points in the first frame.
+        radius_px: the model is the object's surface within this of its points in the first frame ...
+        hull_margin_px: ... and within this of their convex hull (None: anywhere), so that it takes in less of
+            what lies around the object (a door's frame, a drawer's cabinet), which would hold the fit back.
         min_depth, max_depth: valid depth range (m).
         use_agent_mask: keep the pixels of a frame's agent mask out of the fit.
     """
@@ -120,11 +137,12 @@ class ObjectTracker:
     latency_frames = 0
 
     def __init__(self, inner: PointTracker, groups: np.ndarray, *, radius_px: int, min_depth: float,
-                 max_depth: float, use_agent_mask: bool = True) -> None:
+                 max_depth: float, use_agent_mask: bool = True, hull_margin_px: int | None = None) -> None:
         self.inner = inner
         self.name = f'{inner.name}+objects'
         self.groups = np.asarray(groups, int)
         self.radius = max(1, int(radius_px))
+        self.hull_margin = None if hull_margin_px is None else max(0, int(hull_margin_px))
         self.depth_range = (float(min_depth), float(max_depth))
         self.use_agent_mask = bool(use_agent_mask)
         self._objects: dict[int, _Object] = {}
@@ -161,6 +179,8 @@ class ObjectTracker:
             members = np.flatnonzero(self.groups == g)
             region = region_near(pts[members], frame.depth, self.radius, tolerance=3 * FINE_TOLERANCE_M,
                                  min_depth=lo, max_depth=hi)
+            if self.hull_margin is not None:
+                region &= hull_around(pts[members], region.shape, self.hull_margin)
             rv, ru = np.nonzero(region)
             if len(ru) > MAX_MODEL_POINTS:
                 pick = np.linspace(0, len(ru) - 1, MAX_MODEL_POINTS).astype(int)
@@ -303,9 +323,12 @@ def tracks_objects(config: Any, groups: np.ndarray | None) -> bool:
 def object_tracker(inner: PointTracker, groups: np.ndarray | None, frame_width: int, config: Any, *,
                    use_agent_mask: bool) -> PointTracker:
     """``inner`` wrapped in an :class:`ObjectTracker` where :func:`tracks_objects`; else ``inner`` itself. The
-    model's radius is ``config.object_model_radius`` seed-grid steps."""
+    model's radius is ``config.object_model_radius`` seed-grid steps, and its margin outside the points' hull
+    ``config.object_model_margin``."""
     if not tracks_objects(config, groups):
         return inner
-    radius = int(np.ceil(config.object_model_radius * frame_width / config.grid_size))
+    step = frame_width / config.grid_size
+    radius = int(np.ceil(config.object_model_radius * step))
+    margin = int(round(config.object_model_margin * step))
     return ObjectTracker(inner, groups, radius_px=radius, min_depth=config.min_depth_m, max_depth=config.max_depth_m,
-                         use_agent_mask=use_agent_mask)
+                         use_agent_mask=use_agent_mask, hull_margin_px=margin if margin < radius else None)
