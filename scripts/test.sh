@@ -6,7 +6,7 @@ bash scripts/setup.sh --test
 . .venv/bin/activate
 . scripts/ros_env.sh
 set +e
-python -m pytest -q -p no:cacheprovider test/ "$@"
+python -m pytest -q -p no:cacheprovider --durations=25 test/ "$@"
 rc=$?
 set -e
 if [ "$rc" -eq 5 ]; then

@@ -98,10 +98,10 @@ def test_reward_bags_reread_by_mcap(results):
 
 
 @pytest.mark.slow
-def test_two_workers_equal_one(tmp_path):
-    task = BAGS / TASKS[1]
-    assert _run(tmp_path / 'w1', task / 'demo_00', task, '--no-plots', '--workers', 1) == 0
-    assert _run(tmp_path / 'w2', task / 'demo_00', task, '--no-plots', '--workers', 2) == 0
+def test_two_workers_equal_one(tmp_path, demo_npz):
+    task = BAGS / TASKS[0]
+    assert _run(tmp_path / 'w1', demo_npz, task, '--no-plots', '--workers', 1) == 0
+    assert _run(tmp_path / 'w2', demo_npz, task, '--no-plots', '--workers', 2) == 0
     a, b = _read(tmp_path / 'w1' / 'summary.csv'), _read(tmp_path / 'w2' / 'summary.csv')
     assert a == b
     key = lambda r: (r['episode'], int(r['step']))  # noqa: E731
@@ -144,9 +144,9 @@ def test_config_file_is_the_nodes_yaml(tmp_path):
 
 
 @pytest.mark.slow
-def test_ray_local_cluster_equals_local_run(tmp_path):
+def test_ray_local_cluster_equals_local_run(tmp_path, demo_npz):
     ray = pytest.importorskip('ray', reason='Ray is an optional extra (installed by the test set-up)')
-    task = BAGS / TASKS[2]
+    task = BAGS / TASKS[0]
     env = dict(os.environ, RAY_USAGE_STATS_ENABLED='0')
     ray_bin = Path(sys.executable).with_name('ray')
     started = subprocess.run([str(ray_bin), 'start', '--head', '--num-cpus', '2', '--include-dashboard=false',
@@ -156,8 +156,8 @@ def test_ray_local_cluster_equals_local_run(tmp_path):
     try:
         address = next(line.split("'")[1] for line in started.stdout.splitlines()
                        if "ray start --address=" in line)
-        assert _run(tmp_path / 'local', task / 'demo_00', task, '--no-plots') == 0
-        assert _run(tmp_path / 'ray', task / 'demo_00', task, '--no-plots', '--ray', address) == 0
+        assert _run(tmp_path / 'local', demo_npz, task, '--no-plots') == 0
+        assert _run(tmp_path / 'ray', demo_npz, task, '--no-plots', '--ray', address) == 0
     finally:
         ray.shutdown()
         subprocess.run([str(ray_bin), 'stop', '--force'], env=env, capture_output=True, timeout=120)
