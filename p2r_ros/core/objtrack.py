@@ -57,6 +57,8 @@ MAX_ROTATION_STEP = 0.5
 #: A point is seen only where the camera sees a surface within this depth (m) of it at its pixel or one beside
 #: it: where it sees something farther, the point is not there (its object has moved on from a lost fit).
 PRESENT_TOLERANCE_M = 3 * FINE_TOLERANCE_M
+#: ... at most this many pixels from it (a fit a few pixels off a thin, edge-on surface still finds it).
+PRESENT_RADIUS_PX = 1
 #: The depth tolerance of each iteration.
 _TOLERANCES = np.geomspace(COARSE_TOLERANCE_M, FINE_TOLERANCE_M, ITERATIONS)
 _NO_MASK = np.zeros((0, 0), bool)
@@ -198,16 +200,12 @@ class ObjectTracker:
             self.points_3d[members] = q
 
     def correct(self, which: np.ndarray, points: np.ndarray) -> None:
-        """Move points ``which`` to ``points`` for the inner tracker, except those of a fitted object: they follow
-        its pose, which the fit alone moves (a rigid filter that holds an object the fit says is hidden would
-        otherwise pull the inner tracker's start, and so the next fit, back to where it held it)."""
+        """Move points ``which`` to ``points`` for the inner tracker (an object's points follow its pose; a rigid
+        filter that holds an object keeps the inner tracker's points, and so the fit's third start, off the arm
+        that covers it)."""
         correct = getattr(self.inner, 'correct', None)
-        if correct is None:
-            return
-        which = np.asarray(which, int)
-        free = ~np.isin(self.groups[which], list(self._objects))
-        if free.any():
-            correct(which[free], np.asarray(points)[free])
+        if correct is not None:
+            correct(which, points)
 
     def step(self, frame: Frame) -> TrackStep:
         if self._points is None:
@@ -256,8 +254,9 @@ class ObjectTracker:
         """Where the camera sees valid depth at or beside each pixel (3x3) but none of it within
         :data:`PRESENT_TOLERANCE_M` of the point's depth ``z`` (no depth there at all says nothing)."""
         seen_any, present = np.zeros(len(uv), bool), np.zeros(len(uv), bool)
-        for du in (-1.0, 0.0, 1.0):
-            for dv in (-1.0, 0.0, 1.0):
+        steps = np.arange(-PRESENT_RADIUS_PX, PRESENT_RADIUS_PX + 1, dtype=np.float64)
+        for du in steps:
+            for dv in steps:
                 seen = sample_image(depth, uv + np.array([du, dv], np.float32)).astype(np.float64)
                 with np.errstate(invalid='ignore'):
                     valid = np.isfinite(seen) & (seen > 0)
