@@ -114,7 +114,8 @@ SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec('object_model_margin', 4.0, 'object_tracker icp: ... and within this many seed-grid steps of the '
               'convex hull of its points, so that it takes in less of what lies around the object (a door\'s '
               'frame, a drawer\'s cabinet), which holds the fit back; at or above object_model_radius the hull '
-              'adds nothing (docs/benchmark_findings.md).', low=0.0, high=4.0, unit='grid steps'),
+              'adds nothing. 0.25 tracks tier D\'s objects better, but ranks no better (docs/benchmark_findings.md).',
+              low=0.0, high=4.0, unit='grid steps'),
     ParamSpec('matcher', 'sift', 'Demo-to-rollout correspondence backend (sift measured best across the '
               'appearance gap, docs/benchmark_findings.md).', choices=MATCHERS),
     ParamSpec('cross_view_matcher', 'descriptors', 'The matcher where the demo\'s camera is not the rollout\'s and '
