@@ -57,7 +57,7 @@ MAX_ROTATION_STEP = 0.5
 #: A point is seen only where the camera sees a surface within this depth (m) of it at its pixel or one beside
 #: it: where it sees something farther, the point is not there (its object has moved on from a lost fit).
 PRESENT_TOLERANCE_M = 3 * FINE_TOLERANCE_M
-#: ... at most this many pixels from it (a fit a few pixels off a thin, edge-on surface still finds it).
+#: ... at most this many pixels from it (wider windows, tried, did not change the synthetic door).
 PRESENT_RADIUS_PX = 1
 #: The depth tolerance of each iteration.
 _TOLERANCES = np.geomspace(COARSE_TOLERANCE_M, FINE_TOLERANCE_M, ITERATIONS)
@@ -200,9 +200,9 @@ class ObjectTracker:
             self.points_3d[members] = q
 
     def correct(self, which: np.ndarray, points: np.ndarray) -> None:
-        """Move points ``which`` to ``points`` for the inner tracker (an object's points follow its pose; a rigid
-        filter that holds an object keeps the inner tracker's points, and so the fit's third start, off the arm
-        that covers it)."""
+        """Move points ``which`` to ``points`` for the inner tracker (an object's points follow its pose; the
+        corrections of a rigid filter that holds an object also reset the inner tracker's points, the fit's third
+        start: without them tier A ranks worse, docs/benchmark_findings.md)."""
         correct = getattr(self.inner, 'correct', None)
         if correct is not None:
             correct(which, points)
@@ -251,8 +251,8 @@ class ObjectTracker:
 
     @staticmethod
     def _absent(depth: np.ndarray, uv: np.ndarray, z: np.ndarray) -> np.ndarray:
-        """Where the camera sees valid depth at or beside each pixel (3x3) but none of it within
-        :data:`PRESENT_TOLERANCE_M` of the point's depth ``z`` (no depth there at all says nothing)."""
+        """Where the camera sees valid depth within :data:`PRESENT_RADIUS_PX` of each pixel (3x3) but none of it
+        within :data:`PRESENT_TOLERANCE_M` of the point's depth ``z`` (no depth there at all says nothing)."""
         seen_any, present = np.zeros(len(uv), bool), np.zeros(len(uv), bool)
         steps = np.arange(-PRESENT_RADIUS_PX, PRESENT_RADIUS_PX + 1, dtype=np.float64)
         for du in steps:
