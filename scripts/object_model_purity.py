@@ -15,11 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from p2r_ros.bench.points import _load
+from p2r_ros.bench.points import _load, model_purity
 from p2r_ros.config import scorer_config
 from p2r_ros.core import kernels
 from p2r_ros.core.demo import prepare_demo
-from p2r_ros.core.geometry import project_points
 from p2r_ros.core.objtrack import ObjectTracker, object_tracker
 from p2r_ros.core.track import make_tracker
 
@@ -43,11 +42,9 @@ def main() -> None:
                 continue
             tracker.start(frames[0], demo.tracks_2d[0])
             parts = []
-            for g, X in tracker.models.items():
-                uv = np.rint(project_points(X, np.asarray(frames[0].K))).astype(int)
-                share = float(moved[uv[:, 1], uv[:, 0]].mean())
+            for g, share in model_purity(tracker.models, frames[0].K, moved).items():
                 shares[r].append(share)
-                parts.append(f'{share:.2f} of {len(X)}')
+                parts.append(f'{share:.2f} of {len(tracker.models[g])}')
             cells.append(', '.join(parts) or 'no objects')
         print(f'{task.name}: ' + ' | '.join(f'radius {r}: {c}' for r, c in zip(radii, cells)), flush=True)
     print('mean over the objects: ' + ', '.join(f'radius {r}: {np.mean(v):.2f}' for r, v in shares.items() if v))

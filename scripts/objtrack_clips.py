@@ -28,8 +28,8 @@ def main() -> None:
     ap.add_argument('--set', action='append', default=[], metavar='KEY=VALUE', help='a scorer parameter')
     args = ap.parse_args()
     paths = index_clips(args.clips)[:args.n]
-    lk = scorer_config(parse_overrides(args.set))
-    icp = scorer_config({**parse_overrides(args.set), 'object_tracker': 'icp'})
+    overrides = parse_overrides(args.set)
+    lk, icp = scorer_config(overrides), scorer_config({**overrides, 'object_tracker': 'icp'})
     variants = {
         'lk': lambda *_: make_tracker(lk),
         'icp over lk': lambda bodies, size: oracle_tracker(make_tracker(icp), bodies, size[1], icp, masks=False),

@@ -16,11 +16,10 @@ from pathlib import Path
 import numpy as np
 
 from p2r_ros.bench.metrics import TAPVID_SIZE, tapvid_metrics
-from p2r_ros.bench.points import _load, oracle_tracker
+from p2r_ros.bench.points import _load, model_purity, oracle_tracker
 from p2r_ros.config import scorer_config
 from p2r_ros.core import kernels, objtrack
 from p2r_ros.core.demo import _demo_tracker, select_seeds
-from p2r_ros.core.geometry import project_points
 from p2r_ros.core.track import track_sequence
 
 
@@ -35,6 +34,7 @@ def run(tier: str, task: str, demo: int, margins: list[float], frames_too: bool)
     body = truth.body_at(sel.seeds)
     on = np.isin(body, truth.moved_bodies) & (np.arange(len(sel.seeds)) < seeds_cfg.grid_size ** 2)
     seg0 = truth.segmentation[0].astype(int) - 1
+    moved = np.isin(seg0, truth.moved_bodies)
     true = truth.tracks(sel.seeds[on])
     size = frames[0].size
     scale = np.array([TAPVID_SIZE / size[1], TAPVID_SIZE / size[0]])
@@ -46,13 +46,13 @@ def run(tier: str, task: str, demo: int, margins: list[float], frames_too: bool)
             return r & (seg0 == truth.body_at(points[:1])[0]) if pure else r
         objtrack.region_near = carve
         cfg = scorer_config(object_tracker='icp', object_model_margin=margin)
-        fits: list[tuple[int, np.ndarray]] = []
+        turns: list[np.ndarray] = []  # each fit's rotation from the last pose
         fit = objtrack.ObjectTracker._fit
 
         def logged(self, obj, frame, hide, inner=None, _fit=fit):
             R0 = obj.R.copy()
             _fit(self, obj, frame, hide, inner)
-            fits.append((len(obj.X0), obj.R @ R0.T))
+            turns.append(obj.R @ R0.T)
         objtrack.ObjectTracker._fit = logged
         try:
             tracker = oracle_tracker(_demo_tracker(cfg), body[on], size[1], cfg, masks=True)
@@ -61,22 +61,18 @@ def run(tier: str, task: str, demo: int, margins: list[float], frames_too: bool)
             objtrack.region_near, objtrack.ObjectTracker._fit = region_near, fit
         m = tapvid_metrics(tracks, visible, true.tracks, true.visible, size)
         goal = float(np.nanmedian(np.linalg.norm((tracks[-1] - true.tracks[-1]) * scale, axis=1)))
-        purity = []
-        for obj in tracker._objects.values():
-            uv = np.rint(project_points(obj.X0, np.asarray(frames[0].K))).astype(int)
-            purity.append(float(np.isin(seg0[np.clip(uv[:, 1], 0, size[0] - 1), np.clip(uv[:, 0], 0, size[1] - 1)],
-                                        truth.moved_bodies).mean()))
-        sizes = [len(o.X0) for o in tracker._objects.values()]
+        purity = list(model_purity(tracker.models, frames[0].K, moved).values())
+        sizes = [len(X) for X in tracker.models.values()]
         print(f'{tier} {task} demo {demo}, {name}: {int(on.sum())} seeds, model {sizes} px, '
               f'purity {np.round(purity, 2).tolist()}; δ_avg / OA / AJ {m["delta_avg"]:.2f} / '
               f'{m["occlusion_accuracy"]:.2f} / {m["average_jaccard"]:.2f}, goal error {goal:.1f} px')
-        if frames_too and len(tracker._objects) == 1:
+        if frames_too and len(tracker.models) == 1:
             b = truth.moved_bodies[0]
             err = np.linalg.norm((tracks - true.tracks) * scale, axis=2)
             for i in range(1, len(frames)):
                 turn = _angle(truth.body_rot[i][b] @ truth.body_rot[i - 1][b].T)
                 print(f'  frame {i}: error {np.nanmedian(err[i]):.1f} px, true turn {turn:.1f}°, fitted turn '
-                      f'{_angle(fits[i - 1][1]):.1f}°, visible {visible[i].mean():.2f} '
+                      f'{_angle(turns[i - 1]):.1f}°, visible {visible[i].mean():.2f} '
                       f'(true {true.visible[i].mean():.2f})')
 
 

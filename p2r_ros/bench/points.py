@@ -33,6 +33,7 @@ from p2r_ros.config import scorer_config
 from p2r_ros.core import kernels
 from p2r_ros.core.demo import _demo_tracker, check_frames, demo_from_selection, demo_uses_3d, select_seeds
 from p2r_ros.core.episode import EpisodeScorer
+from p2r_ros.core.geometry import project_points
 from p2r_ros.core.objtrack import object_tracker
 from p2r_ros.core.track import make_tracker, track_sequence
 from p2r_ros.errors import P2RError
@@ -178,6 +179,17 @@ def oracle_tracker(inner: Any, bodies: np.ndarray, width: int, config: Any, *, m
     groups = np.unique(bodies, return_inverse=True)[1]
     use = bool(config.use_agent_mask) if masks else bool(config.agent_occlusion)
     return object_tracker(inner, groups, width, config, use_agent_mask=use)
+
+
+def model_purity(models: dict[int, np.ndarray], K: np.ndarray, moved: np.ndarray) -> dict[int, float]:
+    """The share of each object model's first-frame pixels (:attr:`p2r_ros.core.objtrack.ObjectTracker.models`,
+    camera-frame points) that lie on a moved body: ``moved`` is the first frame's ``(H, W)`` bool mask of them."""
+    h, w = moved.shape
+    out = {}
+    for g, X in models.items():
+        uv = np.rint(project_points(X, np.asarray(K, np.float64))).astype(int)
+        out[g] = float(moved[np.clip(uv[:, 1], 0, h - 1), np.clip(uv[:, 0], 0, w - 1)].mean())
+    return out
 
 
 #: A kept point's track that strays this far (px, the demo's own) from its true track was dragged.
