@@ -6,6 +6,7 @@ margin").
 
     python scripts/objtrack_models.py D door-open-v3 drawer-open-v3       # tier, tasks (their first demo)
     python scripts/objtrack_models.py D door-open-v3 --frames --margin 0.25
+    python scripts/objtrack_models.py D door-open-v3 --frames --grow     # the model grows (object_model_growth)
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from p2r_ros.bench.points import _load, model_purity, oracle_tracker
 from p2r_ros.config import scorer_config
 from p2r_ros.core import kernels, objtrack
 from p2r_ros.core.demo import _demo_tracker, select_seeds
+from p2r_ros.core.geometry import project_points
 from p2r_ros.core.track import track_sequence
 
 
@@ -27,7 +29,7 @@ def _angle(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
 
 
-def run(tier: str, task: str, demo: int, margins: list[float], frames_too: bool) -> None:
+def run(tier: str, task: str, demo: int, margins: list[float], frames_too: bool, grow: bool) -> None:
     frames, truth = _load(Path(f'.cache/bench/tier{tier}/{task}/demo_{demo:02d}'))
     seeds_cfg = scorer_config(object_tracker='icp')
     sel = select_seeds(frames, seeds_cfg)
@@ -45,7 +47,7 @@ def run(tier: str, task: str, demo: int, margins: list[float], frames_too: bool)
             r = region_near(points, depth, radius, **kw)
             return r & (seg0 == truth.body_at(points[:1])[0]) if pure else r
         objtrack.region_near = carve
-        cfg = scorer_config(object_tracker='icp', object_model_margin=margin)
+        cfg = scorer_config(object_tracker='icp', object_model_margin=margin, object_model_growth=grow)
         turns: list[np.ndarray] = []  # each fit's rotation from the last pose
         fit = objtrack.ObjectTracker._fit
 
@@ -53,17 +55,42 @@ def run(tier: str, task: str, demo: int, margins: list[float], frames_too: bool)
             R0 = obj.R.copy()
             _fit(self, obj, frame, hide, inner)
             turns.append(obj.R @ R0.T)
-        objtrack.ObjectTracker._fit = logged
+        grown: list[bool] = []  # of each point the model took in: on a moved body in the frame it was taken in
+        grow_fn = objtrack.ObjectTracker._grow
+
+        def logged_growth(self, obj, frame, hide, _grow=grow_fn):
+            n = len(obj.X0)
+            _grow(self, obj, frame, hide)
+            uv = np.rint(project_points(obj.X0[n:] @ obj.R.T + obj.t, frame.K)).astype(int)
+            seg = truth.segmentation[len(turns)].astype(int) - 1
+            v, u = np.clip(uv[:, 1], 0, seg.shape[0] - 1), np.clip(uv[:, 0], 0, seg.shape[1] - 1)
+            grown.extend(np.isin(seg[v, u], truth.moved_bodies).tolist())
+            if len(u) and frames_too:
+                ids, counts = np.unique(seg[v, u], return_counts=True)
+                on_bodies = dict(zip(ids.tolist(), counts.tolist()))
+                print(f'  frame {len(turns)}: took in {len(u)} points, on bodies {on_bodies} (moved '
+                      f'{list(truth.moved_bodies)})')
+        first_sizes: list[int] = []
+        start = objtrack.ObjectTracker.start
+
+        def logged_start(self, frame, points, _start=start):
+            _start(self, frame, points)
+            first_sizes[:] = [len(X) for X in self.models.values()]
+        objtrack.ObjectTracker._fit, objtrack.ObjectTracker._grow = logged, logged_growth
+        objtrack.ObjectTracker.start = logged_start
         try:
             tracker = oracle_tracker(_demo_tracker(cfg), body[on], size[1], cfg, masks=True)
             tracks, visible = track_sequence(tracker, frames, sel.seeds[on])
         finally:
-            objtrack.region_near, objtrack.ObjectTracker._fit = region_near, fit
+            objtrack.region_near, objtrack.ObjectTracker._fit, objtrack.ObjectTracker._grow = region_near, fit, grow_fn
+            objtrack.ObjectTracker.start = start
         m = tapvid_metrics(tracks, visible, true.tracks, true.visible, size)
         goal = float(np.nanmedian(np.linalg.norm((tracks[-1] - true.tracks[-1]) * scale, axis=1)))
-        purity = list(model_purity(tracker.models, frames[0].K, moved).values())
-        sizes = [len(X) for X in tracker.models.values()]
-        print(f'{tier} {task} demo {demo}, {name}: {int(on.sum())} seeds, model {sizes} px, '
+        purity = list(model_purity({g: X[:n] for (g, X), n in zip(tracker.models.items(), first_sizes)},
+                                   frames[0].K, moved).values())
+        took = f', took in {len(grown)} points, {np.mean(grown) if grown else np.nan:.2f} on a moved body' \
+            if grow else ''
+        print(f'{tier} {task} demo {demo}, {name}: {int(on.sum())} seeds, model {first_sizes} points{took}, '
               f'purity {np.round(purity, 2).tolist()}; δ_avg / OA / AJ {m["delta_avg"]:.2f} / '
               f'{m["occlusion_accuracy"]:.2f} / {m["average_jaccard"]:.2f}, goal error {goal:.1f} px')
         if frames_too and len(tracker.models) == 1:
@@ -84,10 +111,11 @@ def main() -> None:
     ap.add_argument('--margin', type=float, nargs='*', default=[4.0, 0.5, 0.25],
                     help='object_model_margin values (4.0: as built, the hull adds nothing)')
     ap.add_argument('--frames', action='store_true', help='the fit frame by frame (one object)')
+    ap.add_argument('--grow', action='store_true', help='with object_model_growth (purity: of the first model)')
     args = ap.parse_args()
     kernels.use_compiled()
     for task in args.tasks:
-        run(args.tier, task, args.demo, args.margin, args.frames)
+        run(args.tier, task, args.demo, args.margin, args.frames, args.grow)
 
 
 if __name__ == '__main__':

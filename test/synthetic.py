@@ -128,3 +128,49 @@ def door_episode(final_theta: float, n: int = 30, *, bar: bool = True,
         bar_x = 20 + 8.0 * (t - 2) if bar and 2 <= t <= 12 else None
         frames.append(door_frame(float(th), bar_x=bar_x, stamp_ns=t * 50_000_000, mask=mask)[0])
     return frames, thetas
+
+
+# A textureless box turning about its vertical axis: its first-frame face turns away, another comes into view.
+BOX_CENTRE = np.array([-0.04, 0.0, 0.8])  # camera frame, metres
+BOX_HALF = 0.08
+BOX_WALL_Z = 1.2
+
+
+def _yaw(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def box_frame(yaw: float, shift: float = 0.0, *, stamp_ns: int = 0) -> tuple[Frame, np.ndarray]:
+    """The box turned by ``yaw`` rad about its vertical axis and moved ``shift`` m to the right (ray-cast), each
+    face a flat grey, before a textured wall. Returns the frame and each pixel's ``(H, W, 3)`` box coordinates
+    (NaN off the box)."""
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
+    R = _yaw(yaw)
+    o, r = -(BOX_CENTRE + [shift, 0.0, 0.0]) @ R, rays @ R  # the camera's centre and its rays in the box's frame
+    with np.errstate(divide='ignore', invalid='ignore'):
+        t1, t2 = (-BOX_HALF - o) / r, (BOX_HALF - o) / r
+    near, far = np.nanmax(np.minimum(t1, t2), axis=-1), np.nanmin(np.maximum(t1, t2), axis=-1)
+    on = (far >= near) & (near > 0)
+    p = o + near[..., None] * r
+    face = np.argmax(np.abs(p) / BOX_HALF, axis=-1) * 2 + (np.take_along_axis(p, np.argmax(
+        np.abs(p), axis=-1)[..., None], axis=-1)[..., 0] > 0)
+    wall = np.repeat(texture(H, W, 5, blur=1.5)[..., None], 3, axis=2).astype(np.float32)
+    rgb = np.where(on[..., None], (70.0 + 25.0 * face)[..., None], wall)
+    depth = np.where(on, near, BOX_WALL_Z).astype(np.float32)
+    coords = np.where(on[..., None], p, np.nan)
+    return Frame(rgb=rgb.astype(np.uint8), depth=depth, K=K.copy(), stamp_ns=stamp_ns), coords
+
+
+def box_points(yaw: float, shift: float, coords: np.ndarray) -> np.ndarray:
+    """``(n, 3)`` camera-frame points of box coordinates ``coords`` with the box turned and moved so."""
+    return coords @ _yaw(yaw).T + BOX_CENTRE + [shift, 0.0, 0.0]
+
+
+def box_episode(final_yaw: float, final_shift: float = 0.0, n: int = 36) -> tuple[list[Frame], np.ndarray]:
+    """The box turning from 0 to ``final_yaw`` and moving to ``final_shift`` between frames 3 and ``n - 3``.
+    Returns the frames and each frame's ``(yaw, shift)``."""
+    a = np.clip((np.arange(n) - 3) / (n - 6), 0.0, 1.0)
+    poses = np.stack([final_yaw * a, final_shift * a], axis=1)
+    return [box_frame(float(y), float(x), stamp_ns=t * 50_000_000)[0] for t, (y, x) in enumerate(poses)], poses

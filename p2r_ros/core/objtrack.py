@@ -52,6 +52,9 @@ DAMPING = 0.01
 DAMPING_FLOOR = 0.3
 #: At most this many model points per object (a regular subsample of the surface near its points).
 MAX_MODEL_POINTS = 2000
+#: The inner tracker's points moved further than this (m) in a frame: they left the object (its third start
+#: is not tried).
+MAX_INNER_STEP_M = 0.1
 #: A rotation step larger than this (rad): the fit diverged.
 MAX_ROTATION_STEP = 0.5
 #: A point is seen only where the camera sees a surface within this depth (m) of it at its pixel or one beside
@@ -59,6 +62,13 @@ MAX_ROTATION_STEP = 0.5
 PRESENT_TOLERANCE_M = 3 * FINE_TOLERANCE_M
 #: ... at most this many pixels from it (wider windows, tried, did not change the synthetic door).
 PRESENT_RADIUS_PX = 1
+#: With ``grow``: surface next to the model's, in depth within :data:`PRESENT_TOLERANCE_M` of it, is a candidate;
+#: it joins the model once it has moved this far (m) with the object, seen where the fit puts it every frame ...
+GROWTH_MOTION_M = 0.02
+#: ... at most this many candidates at a time ...
+MAX_CANDIDATES = 1000
+#: ... and a model of at most this many points.
+MAX_GROWN_POINTS = 2 * MAX_MODEL_POINTS
 #: The depth tolerance of each iteration.
 _TOLERANCES = np.geomspace(COARSE_TOLERANCE_M, FINE_TOLERANCE_M, ITERATIONS)
 _NO_MASK = np.zeros((0, 0), bool)
@@ -121,6 +131,15 @@ class _Object:
         self.R, self.t = np.eye(3), np.zeros(3)
         self.velocity: tuple[np.ndarray, np.ndarray] | None = None
         self.ref_trace: float | None = None
+        #: Whether the last frame's fit held (False: the object kept its pose).
+        self.fitted = False
+        #: The model's pixel spacing in the first frame (it is a regular subsample of the surface there).
+        self.spacing_px = 1
+        #: With ``grow``: the candidates, in the model's frame (:meth:`ObjectTracker._grow`), their normals, and
+        #: where each was in the camera frame when it was taken in.
+        self.cand = np.zeros((0, 3))
+        self.cand_normals = np.zeros((0, 3))
+        self.cand_first = np.zeros((0, 3))
 
 
 class ObjectTracker:
@@ -134,12 +153,15 @@ class ObjectTracker:
             what lies around the object (a door's frame, a drawer's cabinet), which would hold the fit back.
         min_depth, max_depth: valid depth range (m).
         use_agent_mask: keep the pixels of a frame's agent mask out of the fit.
+        grow: the model takes in the surface that comes into view as the object moves (:meth:`_grow`): a door's
+            edge as its face turns away, a drawer's sides as it opens.
     """
 
     latency_frames = 0
 
     def __init__(self, inner: PointTracker, groups: np.ndarray, *, radius_px: int, min_depth: float,
-                 max_depth: float, use_agent_mask: bool = True, hull_margin_px: int | None = None) -> None:
+                 max_depth: float, use_agent_mask: bool = True, hull_margin_px: int | None = None,
+                 grow: bool = False) -> None:
         self.inner = inner
         self.name = f'{inner.name}+objects'
         self.groups = np.asarray(groups, int)
@@ -147,6 +169,7 @@ class ObjectTracker:
         self.hull_margin = None if hull_margin_px is None else max(0, int(hull_margin_px))
         self.depth_range = (float(min_depth), float(max_depth))
         self.use_agent_mask = bool(use_agent_mask)
+        self.grow = bool(grow)
         self._objects: dict[int, _Object] = {}
         self._members: dict[int, np.ndarray] = {}
         self._K: np.ndarray | None = None
@@ -156,7 +179,8 @@ class ObjectTracker:
 
     @property
     def models(self) -> dict[int, np.ndarray]:
-        """Each object's model: ``{group: (m, 3)}`` camera-frame points of its first frame."""
+        """Each object's model: ``{group: (m, 3)}`` points in the first frame's camera frame (with ``grow``, also
+        those it took in later, where they would have been in that frame)."""
         return {g: obj.X0 for g, obj in self._objects.items()}
 
     def _hide(self, frame: Frame) -> np.ndarray | None:
@@ -184,6 +208,7 @@ class ObjectTracker:
             if self.hull_margin is not None:
                 region &= hull_around(pts[members], region.shape, self.hull_margin)
             rv, ru = np.nonzero(region)
+            spacing = max(1, int(np.ceil(np.sqrt(len(ru) / MAX_MODEL_POINTS))))
             if len(ru) > MAX_MODEL_POINTS:
                 pick = np.linspace(0, len(ru) - 1, MAX_MODEL_POINTS).astype(int)
                 ru, rv = ru[pick], rv[pick]
@@ -195,7 +220,9 @@ class ObjectTracker:
             q = lift_points(frame.depth, K, pts[members], min_depth=lo, max_depth=hi)
             ui, vi = np.rint(pts[members]).astype(int).T
             qn = surface_at(frame.depth, K, ui, vi, min_depth=lo, max_depth=hi)[1]
-            self._objects[int(g)] = _Object(X0, N0, q, qn)
+            obj = _Object(X0, N0, q, qn)
+            obj.spacing_px = spacing
+            self._objects[int(g)] = obj
             self._members[int(g)] = members
             self.points_3d[members] = q
 
@@ -223,6 +250,8 @@ class ObjectTracker:
         for g, obj in self._objects.items():
             members = self._members[g]
             self._fit(obj, frame, hide, self._inner_motion(obj, frame, s.points[members], s.visible[members]))
+            if self.grow and obj.fitted:
+                self._grow(obj, frame, hide)
             X = obj.queries @ obj.R.T + obj.t
             uv = project_points(X, self._K)
             ok = np.isfinite(uv).all(axis=1)
@@ -274,6 +303,8 @@ class ObjectTracker:
         if ok.sum() < 3:
             return None
         step = np.median(X[ok] - (obj.queries[ok] @ obj.R.T + obj.t), axis=0)
+        if np.linalg.norm(step) > MAX_INNER_STEP_M:  # the points slid off the object onto what lies behind it
+            return None
         return obj.R, obj.t + step
 
     def _fit(self, obj: _Object, frame: Frame, hide: np.ndarray | None,
@@ -291,12 +322,108 @@ class ObjectTracker:
                 distinct.append((R, t))
         fits = [self._icp(obj, frame.depth, hide, R, t) for R, t in distinct]
         R, t, score = max(fits, key=lambda f: f[2])
-        if not np.isfinite(score):
+        obj.fitted = bool(np.isfinite(score))
+        if not obj.fitted:
             obj.velocity = None
             return
         dR = R @ R0.T
         obj.velocity = (dR, t - dR @ t0)
         obj.R, obj.t = R, t
+
+    def _grow(self, obj: _Object, frame: Frame, hide: np.ndarray | None) -> None:
+        """Grow the model by the surface that comes into view as the object moves, after a fit that held.
+
+        Candidates are the pixels within the model's radius of its points that the camera sees where the fit
+        puts them, not already near one of them, and within :data:`PRESENT_TOLERANCE_M` in depth of the nearest
+        (the object's surface goes on; a wall behind it does not), on the model's pixel spacing; never the
+        agent's (``hide``). Each frame a candidate is moved with the object: where the camera sees nothing there
+        within :data:`FINE_TOLERANCE_M`, or a surface whose normal disagrees, it is dropped (what stays put as
+        the object moves away: the door's frame, the table); where something nearer covers it, it waits. Once
+        it has moved :data:`GROWTH_MOTION_M` with the object, always seen where the fit put it, it joins the
+        model. Candidates never act in the fit."""
+        import cv2
+
+        h, w = frame.size
+        lo, hi = self.depth_range
+        K = self._K
+        if len(obj.cand):  # the candidates' test: seen where the object's motion puts them
+            X, N = obj.cand @ obj.R.T + obj.t, obj.cand_normals @ obj.R.T
+            uv = project_points(X, K)
+            fin = np.isfinite(uv).all(axis=1)
+            ui, vi = np.where(fin[:, None], np.rint(uv), -1).astype(int).T
+            S, SN = surface_at(frame.depth, K, ui, vi, min_depth=lo, max_depth=hi, hide=hide)
+            with np.errstate(invalid='ignore'):
+                seen = np.abs(S[:, 2] - X[:, 2]) <= FINE_TOLERANCE_M
+                agree = seen & ((SN * N).sum(axis=1) >= MIN_NORMAL_COSINE)
+                covered = S[:, 2] < X[:, 2] - FINE_TOLERANCE_M
+            unknown = ~np.isfinite(S[:, 2]) | covered | (seen & ~np.isfinite(SN).all(axis=1))
+            # Decided once moved far enough: the object's if its first pixel no longer shows it where it was
+            # (else it may be what stays put, a plane that the motion slides within: dropped).
+            decided = agree & (np.linalg.norm(X - obj.cand_first, axis=1) >= GROWTH_MOTION_M)
+            fu, fv = np.rint(project_points(obj.cand_first, K)).astype(int).T
+            F = surface_at(frame.depth, K, fu, fv, min_depth=lo, max_depth=hi, hide=hide)[0]
+            with np.errstate(invalid='ignore'):
+                stayed = ~(F[:, 2] > obj.cand_first[:, 2] + FINE_TOLERANCE_M)  # the same, nearer (covered) or none
+            join = decided & ~stayed
+            keep = (agree | unknown) & ~decided
+            room = MAX_GROWN_POINTS - len(obj.X0)
+            if join.any() and room > 0:
+                idx = np.flatnonzero(join)[:room]
+                obj.X0 = np.ascontiguousarray(np.concatenate([obj.X0, obj.cand[idx]]))
+                obj.N0 = np.ascontiguousarray(np.concatenate([obj.N0, obj.cand_normals[idx]]))
+            obj.cand, obj.cand_normals, obj.cand_first = obj.cand[keep], obj.cand_normals[keep], obj.cand_first[keep]
+        if len(obj.X0) >= MAX_GROWN_POINTS or len(obj.cand) >= MAX_CANDIDATES:
+            return
+        # New candidates: next to the model's points that the camera sees where the fit put them.
+        X = obj.X0 @ obj.R.T + obj.t
+        uv = project_points(X, K)
+        with np.errstate(invalid='ignore'):
+            inside = np.isfinite(uv).all(axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) \
+                & (uv[:, 1] <= h - 1)
+        ui, vi = np.rint(uv[inside]).astype(int).T
+        z = np.asarray(frame.depth, np.float64)[vi, ui]
+        with np.errstate(invalid='ignore'):
+            paired = np.abs(z - X[inside, 2]) <= FINE_TOLERANCE_M
+        if not paired.any():
+            return
+        model_depth = np.zeros((h, w), np.float32)
+        model_depth[vi[paired], ui[paired]] = X[inside][paired, 2]
+        taken = np.zeros((h, w), np.uint8)
+        taken[vi, ui] = 1
+        if len(obj.cand):
+            cuv = project_points(obj.cand @ obj.R.T + obj.t, K)
+            cuv = cuv[np.isfinite(cuv).all(axis=1)]
+            cu_, cv_ = np.clip(np.rint(cuv), 0, [w - 1, h - 1]).astype(int).T
+            taken[cv_, cu_] = 1
+        spacing = obj.spacing_px
+
+        def disk(r: int) -> np.ndarray:
+            return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+        near = cv2.dilate((model_depth > 0).astype(np.uint8), disk(self.radius)) > 0
+        near &= ~(cv2.dilate(taken, disk(spacing)) > 0)
+        near[np.arange(h) % spacing != 0] = False
+        near[:, np.arange(w) % spacing != 0] = False
+        if hide is not None:
+            near &= ~hide
+        cv, cu = np.nonzero(near)
+        if len(cu) == 0:
+            return
+        # The depth of the nearest paired model point (a distance transform's labels name it).
+        _, labels = cv2.distanceTransformWithLabels((model_depth <= 0).astype(np.uint8), cv2.DIST_L2, 3,
+                                                    labelType=cv2.DIST_LABEL_PIXEL)
+        ly, lx = np.nonzero(model_depth > 0)
+        lookup = np.zeros(labels.max() + 1, np.float32)
+        lookup[labels[ly, lx]] = model_depth[ly, lx]
+        nearest = lookup[labels[cv, cu]]
+        Xt, Nt = surface_at(frame.depth, K, cu, cv, min_depth=lo, max_depth=hi, hide=hide)
+        with np.errstate(invalid='ignore'):
+            ok = np.isfinite(Xt).all(axis=1) & np.isfinite(Nt).all(axis=1) & \
+                (np.abs(Xt[:, 2] - nearest) <= PRESENT_TOLERANCE_M)
+        ok &= np.cumsum(ok) <= MAX_CANDIDATES - len(obj.cand)
+        if ok.any():
+            obj.cand = np.concatenate([obj.cand, (Xt[ok] - obj.t) @ obj.R])
+            obj.cand_normals = np.concatenate([obj.cand_normals, Nt[ok] @ obj.R])
+            obj.cand_first = np.concatenate([obj.cand_first, Xt[ok]])
 
     def _icp(self, obj: _Object, depth: np.ndarray, hide: np.ndarray | None, R: np.ndarray,
              t: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
@@ -330,4 +457,5 @@ def object_tracker(inner: PointTracker, groups: np.ndarray | None, frame_width: 
     radius = int(np.ceil(config.object_model_radius * step))
     margin = int(round(config.object_model_margin * step))
     return ObjectTracker(inner, groups, radius_px=radius, min_depth=config.min_depth_m, max_depth=config.max_depth_m,
-                         use_agent_mask=use_agent_mask, hull_margin_px=margin if margin < radius else None)
+                         use_agent_mask=use_agent_mask, hull_margin_px=margin if margin < radius else None,
+                         grow=getattr(config, 'object_model_growth', False))
