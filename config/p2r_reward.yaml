@@ -11,6 +11,7 @@
     object_tracker: "none"
     object_model_radius: 1.0
     object_model_margin: 4.0
+    object_model_growth: false
     matcher: "sift"
     cross_view_matcher: "descriptors"
     view_warp: "auto"
