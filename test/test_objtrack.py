@@ -198,6 +198,71 @@ def test_the_model_stays_near_the_hull_of_its_points_where_the_margin_asks():
     assert object_tracker(make_tracker(cfg), groups, 128, cfg, use_agent_mask=False).hull_margin == 4
 
 
+def test_the_point_trackers_step_is_not_tried_where_its_points_left_the_object():
+    """The fit's third start is the pose moved by the median step of the point tracker's points; where those
+    points slid off the object onto the wall 0.2 m behind it (a textureless face that the tracker cannot hold),
+    that start is not tried (it would fit the object's face to the wall's plane)."""
+    frames, _ = door_episode(0.0, n=2, bar=False)
+    pts, _ = _door_points()
+    tracker = ObjectTracker(_Inner(blind_after=10), np.zeros(len(pts), int), radius_px=6, min_depth=0.1,
+                            max_depth=4.0)
+    tracker.start(frames[0], pts)
+    obj = tracker._objects[0]
+    visible = np.ones(len(pts), bool)
+    R, t = tracker._inner_motion(obj, frames[1], pts + [1.0, 0.0], visible)
+    assert 0 < np.linalg.norm(t) < 0.05  # a pixel's slide on the door: tried
+    off = np.column_stack([np.full(len(pts), 120.0), pts[:, 1]])  # the wall beside the door
+    assert tracker._inner_motion(obj, frames[1], off, visible) is None
+
+
+def test_on_the_bundled_door_the_model_takes_in_what_comes_into_view_and_follows_the_swing():
+    """The bundled door's demo, its true door points (the seed grid's points on the moved body) tracked with the
+    model near them (object_model_margin 0.25). Its first-frame face turns away as the door swings 85 degrees: the
+    model as built falls behind and ends more than 4 px off; with object_model_growth it takes in the door's
+    surface that comes into view, none of what stays put, and ends within 2.5 px."""
+    from conftest import BAGS
+
+    from p2r_ros.bench.points import _load, oracle_tracker
+    from p2r_ros.core.demo import _demo_tracker
+    from p2r_ros.core.geometry import project_points
+
+    frames, truth = _load(BAGS / 'door-open-v3' / 'demo_00')
+    h, w = frames[0].size
+    step = w / 32
+    v, u = np.mgrid[step / 2:h:step, step / 2:w:step]
+    grid = np.stack([u.ravel(), v.ravel()], axis=1).astype(np.float32)
+    body = truth.body_at(grid)
+    on = np.isin(body, truth.moved_bodies)
+    assert on.sum() >= 10
+    true = truth.tracks(grid[on])
+    last = {}
+    for grow in (False, True):
+        cfg = scorer_config(object_tracker='icp', object_model_margin=0.25, object_model_growth=grow)
+        tracker = oracle_tracker(_demo_tracker(cfg), body[on], w, cfg, masks=True)
+        first = {}
+        start = tracker.start
+
+        def started(frame, points, _start=start, _tracker=tracker, _first=first):
+            _start(frame, points)
+            _first.update({g: len(X) for g, X in _tracker.models.items()})
+        tracker.start = started
+        tracks, _ = track_sequence(tracker, frames, grid[on])
+        last[grow] = float(np.median(np.linalg.norm(tracks[-1] - true.tracks[-1], axis=1)))
+        (g, model), = tracker.models.items()
+        grown = model[first[g]:]
+        assert grow == (len(grown) > 0)
+    assert last[False] > 4.0 and last[True] < 2.5, last
+    # What it took in, where the last frame shows it, lies on the door (in its first frame's camera frame,
+    # moved by the fit).
+    obj = tracker._objects[g]
+    X = grown @ obj.R.T + obj.t
+    uv = np.rint(project_points(X, frames[-1].K)).astype(int)
+    seen = np.abs(frames[-1].depth[uv[:, 1], uv[:, 0]] - X[:, 2]) < 0.02
+    assert seen.sum() >= 10
+    on_door = np.isin(truth.segmentation[-1].astype(int)[uv[:, 1], uv[:, 0]] - 1, truth.moved_bodies)
+    assert on_door[seen].mean() > 0.95
+
+
 def test_the_compiled_fit_is_numpys_and_is_compiled_ahead():
     """Offline scoring's numba fit gives numpy's tracks (to 1e-4 px), and warm_up compiled every type that the
     tracker passes it (a read-only depth view as the node's, an agent mask): none is compiled mid-episode."""

@@ -17,6 +17,9 @@ camera sees only farther surfaces around its pixel (the object is not where the 
   step that the inner tracker's visible points show (their median); the fit that explains more of the
   model (pairs, less the model points the camera sees through) is kept.
 - Damping keeps the directions the surface does not constrain (a plane sliding in itself) where they were.
+- With ``grow`` (``object_model_growth``) the model takes in the surface that comes into view as the object
+  moves, once it has moved with the object (:meth:`ObjectTracker._grow`): a door's first-frame face turns away
+  as it swings, and a model of that face alone loses it.
 - Frames without depth, and fits with too few pairs, hold the object where it was.
 
 Points without a group (``-1``) are left to the inner tracker. The agent mask, where a frame has one and the
