@@ -1,5 +1,6 @@
 """The rollout's cost per frame at 640x480 with ``object_tracker`` none (the tracker alone) and icp (its fit
-compiled, as a scorer with it runs, and as numpy statements), in one run.
+compiled, as a scorer with it runs, and as numpy statements; and compiled with its model kept near its points and
+growing, ``object_model_margin: 0.25`` and ``object_model_growth``), in one run.
 
 The latency bench's drawer-open demo and rollout (recorded once into ``.cache/bench/latency`` by
 :func:`p2r_ros.bench.latency.ensure_frames`); the demo is prepared with the defaults, so that its objects (the rigid
@@ -35,11 +36,12 @@ def main() -> None:
     compiled = {name: getattr(kernels, name) for name in FIT}
     for run in range(1, 4):
         medians = {}
-        for way in ('none', 'icp', 'icp, numpy fit'):
+        for way in ('none', 'icp', 'icp, numpy fit', 'icp, growing'):
             name = way.split(',')[0]
             for fn in FIT:
                 setattr(kernels, fn, getattr(kernels.numpy_kernels, fn) if 'numpy' in way else compiled[fn])
-            scorer = EpisodeScorer(demo, scorer_config(object_tracker=name))
+            grow = {'object_model_margin': 0.25, 'object_model_growth': True} if 'growing' in way else {}
+            scorer = EpisodeScorer(demo, scorer_config(object_tracker=name, **grow))
             t0 = time.perf_counter()
             scorer.start(frames[0])
             start = time.perf_counter() - t0
@@ -53,7 +55,8 @@ def main() -> None:
             print(f'run {run}, object_tracker {way}: start {1000 * start:.1f} ms, step median {medians[way]:.2f} ms, '
                   f'p99 {1000 * np.percentile(steps, 99):.2f} ms')
         print(f'run {run}, step medians: icp / none {medians["icp"] / medians["none"]:.1f}x, numpy fit / compiled '
-              f'{medians["icp, numpy fit"] / medians["icp"]:.1f}x')
+              f'{medians["icp, numpy fit"] / medians["icp"]:.1f}x, growing / icp '
+              f'{medians["icp, growing"] / medians["icp"]:.2f}x')
 
 
 if __name__ == '__main__':

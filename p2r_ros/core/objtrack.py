@@ -384,30 +384,35 @@ class ObjectTracker:
             inside = np.isfinite(uv).all(axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) \
                 & (uv[:, 1] <= h - 1)
         ui, vi = np.rint(uv[inside]).astype(int).T
-        z = np.asarray(frame.depth, np.float64)[vi, ui]
+        z = frame.depth[vi, ui].astype(np.float64)
         with np.errstate(invalid='ignore'):
             paired = np.abs(z - X[inside, 2]) <= FINE_TOLERANCE_M
         if not paired.any():
             return
-        model_depth = np.zeros((h, w), np.float32)
-        model_depth[vi[paired], ui[paired]] = X[inside][paired, 2]
-        taken = np.zeros((h, w), np.uint8)
-        taken[vi, ui] = 1
+        spacing = obj.spacing_px
+        # The work is done in the box around the model's pixels (a frame at 640x480 costs what the object does).
+        pad = self.radius + spacing + 1
+        x0, x1 = max(0, ui.min() - pad), min(w, ui.max() + pad + 1)
+        y0, y1 = max(0, vi.min() - pad), min(h, vi.max() + pad + 1)
+        bh, bw = y1 - y0, x1 - x0
+        model_depth = np.zeros((bh, bw), np.float32)
+        model_depth[vi[paired] - y0, ui[paired] - x0] = X[inside][paired, 2]
+        taken = np.zeros((bh, bw), np.uint8)
+        taken[vi - y0, ui - x0] = 1
         if len(obj.cand):
             cuv = project_points(obj.cand @ obj.R.T + obj.t, K)
-            cuv = cuv[np.isfinite(cuv).all(axis=1)]
-            cu_, cv_ = np.clip(np.rint(cuv), 0, [w - 1, h - 1]).astype(int).T
-            taken[cv_, cu_] = 1
-        spacing = obj.spacing_px
+            cuv = np.rint(cuv[np.isfinite(cuv).all(axis=1)]).astype(int) - [x0, y0]
+            cuv = cuv[(cuv[:, 0] >= 0) & (cuv[:, 0] < bw) & (cuv[:, 1] >= 0) & (cuv[:, 1] < bh)]
+            taken[cuv[:, 1], cuv[:, 0]] = 1
 
         def disk(r: int) -> np.ndarray:
             return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
         near = cv2.dilate((model_depth > 0).astype(np.uint8), disk(self.radius)) > 0
         near &= ~(cv2.dilate(taken, disk(spacing)) > 0)
-        near[np.arange(h) % spacing != 0] = False
-        near[:, np.arange(w) % spacing != 0] = False
+        near[(np.arange(y0, y1) % spacing) != 0] = False
+        near[:, (np.arange(x0, x1) % spacing) != 0] = False
         if hide is not None:
-            near &= ~hide
+            near &= ~hide[y0:y1, x0:x1]
         cv, cu = np.nonzero(near)
         if len(cu) == 0:
             return
@@ -418,6 +423,7 @@ class ObjectTracker:
         lookup = np.zeros(labels.max() + 1, np.float32)
         lookup[labels[ly, lx]] = model_depth[ly, lx]
         nearest = lookup[labels[cv, cu]]
+        cu, cv = cu + x0, cv + y0
         Xt, Nt = surface_at(frame.depth, K, cu, cv, min_depth=lo, max_depth=hi, hide=hide)
         with np.errstate(invalid='ignore'):
             ok = np.isfinite(Xt).all(axis=1) & np.isfinite(Nt).all(axis=1) & \
