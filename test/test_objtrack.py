@@ -125,22 +125,13 @@ def door_returns():
 @pytest.mark.slow
 def test_the_reward_ranks_how_far_the_door_opened(door_returns):
     """With the object tracker the demo's goal lies where the door's points end, and the returns rank the
-    rollouts opened most of the way, half way and not at all in that order, the fully opened one above the
-    closed; with Lucas-Kanade alone the door's points never move, and every rollout scores the same."""
+    rollouts opened all the way, most of the way, half way and not at all in that order; with Lucas-Kanade alone
+    the door's points never move, and every rollout scores the same. (In the fully opened rollout the door turns
+    edge-on and the point tracker's points slide onto the wall: the fit no longer starts from their step there.)"""
     full, most, half, closed = door_returns['icp']
-    assert most > half > closed and full > closed, door_returns
+    assert full > most > half > closed, door_returns
     none = door_returns['none']
     assert np.ptp(none) < 0.01 * abs(np.mean(none)), door_returns
-
-
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason='in the fully opened rollout the door turns edge-on, the fit falls a few '
-                   'pixels off its thin outline, its points are hidden for three frames, the rigid filter holds the '
-                   'door there and its corrections hold the fit back: the rollout ends 6 px off and scores below '
-                   'those opened most of the way and half way (docs/benchmark_findings.md)')
-def test_the_fully_opened_door_ranks_first(door_returns):
-    full, most, half, _ = door_returns['icp']
-    assert full > most and full > half, door_returns
 
 
 class _Inner:
