@@ -7,6 +7,7 @@ margin").
     python scripts/objtrack_models.py D door-open-v3 drawer-open-v3       # tier, tasks (their first demo)
     python scripts/objtrack_models.py D door-open-v3 --frames --margin 0.25
     python scripts/objtrack_models.py D door-open-v3 --frames --grow     # the model grows (object_model_growth)
+    python scripts/objtrack_models.py bags drawer-open-v3 --grow           # the bundled bags' demos
 """
 
 from __future__ import annotations
@@ -30,7 +31,8 @@ def _angle(R: np.ndarray) -> float:
 
 
 def run(tier: str, task: str, demo: int, margins: list[float], frames_too: bool, grow: bool) -> None:
-    frames, truth = _load(Path(f'.cache/bench/tier{tier}/{task}/demo_{demo:02d}'))
+    data = Path(tier) if Path(tier).is_dir() else Path(f'.cache/bench/tier{tier}')
+    frames, truth = _load(data / task / f'demo_{demo:02d}')
     seeds_cfg = scorer_config(object_tracker='icp')
     sel = select_seeds(frames, seeds_cfg)
     body = truth.body_at(sel.seeds)
@@ -105,7 +107,7 @@ def run(tier: str, task: str, demo: int, margins: list[float], frames_too: bool,
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument('tier')
+    ap.add_argument('tier', help='a benchmark tier (its folder .cache/bench/tier<TIER>), or a folder of tasks (bags)')
     ap.add_argument('tasks', nargs='+')
     ap.add_argument('--demo', type=int, default=0)
     ap.add_argument('--margin', type=float, nargs='*', default=[4.0, 0.5, 0.25],
