@@ -343,7 +343,10 @@ class ObjectTracker:
         within :data:`FINE_TOLERANCE_M`, or a surface whose normal disagrees, it is dropped (what stays put as
         the object moves away: the door's frame, the table); where something nearer covers it, it waits. Once
         it has moved :data:`GROWTH_MOTION_M` with the object, always seen where the fit put it, it joins the
-        model. Candidates never act in the fit."""
+        model if its first pixel now shows something farther than it was there (the object has left that pixel),
+        and is dropped if not: a static plane that the motion slides within looks the same under both motions
+        (on tier D's door, without this test, 98% of what joined was the door's frame). Candidates never act in
+        the fit."""
         import cv2
 
         h, w = frame.size
@@ -366,7 +369,7 @@ class ObjectTracker:
             fu, fv = np.rint(project_points(obj.cand_first, K)).astype(int).T
             F = surface_at(frame.depth, K, fu, fv, min_depth=lo, max_depth=hi, hide=hide)[0]
             with np.errstate(invalid='ignore'):
-                stayed = ~(F[:, 2] > obj.cand_first[:, 2] + FINE_TOLERANCE_M)  # the same, nearer (covered) or none
+                stayed = ~(F[:, 2] > obj.cand_first[:, 2] + FINE_TOLERANCE_M)  # the same, nearer, or no depth
             join = decided & ~stayed
             keep = (agree | unknown) & ~decided
             room = MAX_GROWN_POINTS - len(obj.X0)
