@@ -345,8 +345,7 @@ class ObjectTracker:
         it has moved :data:`GROWTH_MOTION_M` with the object, always seen where the fit put it, it joins the
         model if its first pixel now shows something farther than it was there (the object has left that pixel),
         and is dropped if not: a static plane that the motion slides within looks the same under both motions
-        (on tier D's door, without this test, 98% of what joined was the door's frame). Candidates never act in
-        the fit."""
+        (without this test, tier D's door took in its frame). Candidates never act in the fit."""
         import cv2
 
         h, w = frame.size
