@@ -128,4 +128,3 @@ def door_episode(final_theta: float, n: int = 30, *, bar: bool = True,
         bar_x = 20 + 8.0 * (t - 2) if bar and 2 <= t <= 12 else None
         frames.append(door_frame(float(th), bar_x=bar_x, stamp_ns=t * 50_000_000, mask=mask)[0])
     return frames, thetas
-
