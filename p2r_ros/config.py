@@ -118,8 +118,8 @@ SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
               low=0.0, high=4.0, unit='grid steps'),
     ParamSpec('object_model_growth', False, 'object_tracker icp: the model takes in the surface that comes into '
               'view as its object moves (a door\'s edge as its face turns away, a drawer\'s sides as it opens): '
-              'pixels near it that move with it and came in front of what the camera saw there before '
-              '(docs/benchmark_findings.md).'),
+              'pixels next to it, continuous with it in depth, that have moved 2 cm with the fit and left their '
+              'first pixel. It needs object_model_margin (0.25) to move the door at all (docs/benchmark_findings.md).'),
     ParamSpec('matcher', 'sift', 'Demo-to-rollout correspondence backend (sift measured best across the '
               'appearance gap, docs/benchmark_findings.md).', choices=MATCHERS),
     ParamSpec('cross_view_matcher', 'descriptors', 'The matcher where the demo\'s camera is not the rollout\'s and '

@@ -120,9 +120,21 @@ def hull_around(points: np.ndarray, shape: tuple[int, int], margin: int) -> np.n
     if len(pts) == 0:
         return mask.astype(bool)
     cv2.fillConvexPoly(mask, cv2.convexHull(np.rint(pts).astype(np.int32)), 1)
-    if margin > 0:
-        mask = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin + 1, 2 * margin + 1)))
-    return mask.astype(bool)
+    return _dilate_disk(mask, margin) if margin > 0 else mask.astype(bool)
+
+
+def _dilate_disk(mask: np.ndarray, radius: int) -> np.ndarray:
+    """``(H, W) bool``: the ``uint8`` ``mask`` grown by a disk of ``radius`` pixels."""
+    import cv2
+
+    return cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))) > 0
+
+
+def _in_image(uv: np.ndarray, h: int, w: int) -> np.ndarray:
+    """``(n,) bool``: the ``(n, 2)`` pixels that are finite and within an ``h`` x ``w`` image."""
+    with np.errstate(invalid='ignore'):
+        return np.isfinite(uv).all(axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) \
+            & (uv[:, 1] <= h - 1)
 
 
 class _Object:
@@ -134,8 +146,6 @@ class _Object:
         self.R, self.t = np.eye(3), np.zeros(3)
         self.velocity: tuple[np.ndarray, np.ndarray] | None = None
         self.ref_trace: float | None = None
-        #: Whether the last frame's fit held (False: the object kept its pose).
-        self.fitted = False
         #: The model's pixel spacing in the first frame (it is a regular subsample of the surface there).
         self.spacing_px = 1
         #: With ``grow``: the candidates, in the model's frame (:meth:`ObjectTracker._grow`), their normals, and
@@ -253,7 +263,7 @@ class ObjectTracker:
         for g, obj in self._objects.items():
             members = self._members[g]
             self._fit(obj, frame, hide, self._inner_motion(obj, frame, s.points[members], s.visible[members]))
-            if self.grow and obj.fitted:
+            if self.grow and obj.velocity is not None:  # the fit held (a failed one clears the velocity)
                 self._grow(obj, frame, hide)
             X = obj.queries @ obj.R.T + obj.t
             uv = project_points(X, self._K)
@@ -271,9 +281,7 @@ class ObjectTracker:
         """Visible: in the image, facing the camera, not on the agent (``hide``), nothing seen nearer, and the
         surface seen there (:meth:`_absent`)."""
         h, w = frame.size
-        with np.errstate(invalid='ignore'):
-            inside = np.isfinite(uv).all(axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) \
-                & (uv[:, 1] <= h - 1)
+        inside = _in_image(uv, h, w)
         at = np.nan_to_num(uv)
         z = sample_image(frame.depth, at).astype(np.float64)
         with np.errstate(invalid='ignore'):
@@ -325,8 +333,7 @@ class ObjectTracker:
                 distinct.append((R, t))
         fits = [self._icp(obj, frame.depth, hide, R, t) for R, t in distinct]
         R, t, score = max(fits, key=lambda f: f[2])
-        obj.fitted = bool(np.isfinite(score))
-        if not obj.fitted:
+        if not np.isfinite(score):
             obj.velocity = None
             return
         dR = R @ R0.T
@@ -382,9 +389,7 @@ class ObjectTracker:
         # New candidates: next to the model's points that the camera sees where the fit put them.
         X = obj.X0 @ obj.R.T + obj.t
         uv = project_points(X, K)
-        with np.errstate(invalid='ignore'):
-            inside = np.isfinite(uv).all(axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) \
-                & (uv[:, 1] <= h - 1)
+        inside = _in_image(uv, h, w)
         ui, vi = np.rint(uv[inside]).astype(int).T
         z = frame.depth[vi, ui].astype(np.float64)
         with np.errstate(invalid='ignore'):
@@ -406,11 +411,8 @@ class ObjectTracker:
             cuv = np.rint(cuv[np.isfinite(cuv).all(axis=1)]).astype(int) - [x0, y0]
             cuv = cuv[(cuv[:, 0] >= 0) & (cuv[:, 0] < bw) & (cuv[:, 1] >= 0) & (cuv[:, 1] < bh)]
             taken[cuv[:, 1], cuv[:, 0]] = 1
-
-        def disk(r: int) -> np.ndarray:
-            return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-        near = cv2.dilate((model_depth > 0).astype(np.uint8), disk(self.radius)) > 0
-        near &= ~(cv2.dilate(taken, disk(spacing)) > 0)
+        near = _dilate_disk((model_depth > 0).astype(np.uint8), self.radius)
+        near &= ~_dilate_disk(taken, spacing)
         near[(np.arange(y0, y1) % spacing) != 0] = False
         near[:, (np.arange(x0, x1) % spacing) != 0] = False
         if hide is not None:
