@@ -8,6 +8,7 @@ margin").
     python scripts/objtrack_models.py D door-open-v3 --frames --margin 0.25
     python scripts/objtrack_models.py D door-open-v3 --frames --grow     # the model grows (object_model_growth)
     python scripts/objtrack_models.py bags drawer-open-v3 --grow           # the bundled bags' demos
+    python scripts/objtrack_models.py A drawer-open-v3 --demo 2 --widen     # a small model widened (object_model_widen)
 """
 
 from __future__ import annotations
@@ -30,7 +31,8 @@ def _angle(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
 
 
-def run(tier: str, task: str, demo: int, margins: list[float], frames_too: bool, grow: bool) -> None:
+def run(tier: str, task: str, demo: int, margins: list[float], frames_too: bool, grow: bool,
+        widen: bool = False) -> None:
     data = Path(tier) if Path(tier).is_dir() else Path(f'.cache/bench/tier{tier}')
     frames, truth = _load(data / task / f'demo_{demo:02d}')
     seeds_cfg = scorer_config(object_tracker='icp')
@@ -49,7 +51,8 @@ def run(tier: str, task: str, demo: int, margins: list[float], frames_too: bool,
             r = region_near(points, depth, radius, **kw)
             return r & (seg0 == truth.body_at(points[:1])[0]) if pure else r
         objtrack.region_near = carve
-        cfg = scorer_config(object_tracker='icp', object_model_margin=margin, object_model_growth=grow)
+        cfg = scorer_config(object_tracker='icp', object_model_margin=margin, object_model_growth=grow,
+                            object_model_widen=widen)
         turns: list[np.ndarray] = []  # each fit's rotation from the last pose
         fit = objtrack.ObjectTracker._fit
 
@@ -114,10 +117,11 @@ def main() -> None:
                     help='object_model_margin values (4.0: as built, the hull adds nothing)')
     ap.add_argument('--frames', action='store_true', help='the fit frame by frame (one object)')
     ap.add_argument('--grow', action='store_true', help='with object_model_growth (purity: of the first model)')
+    ap.add_argument('--widen', action='store_true', help='with object_model_widen')
     args = ap.parse_args()
     kernels.use_compiled()
     for task in args.tasks:
-        run(args.tier, task, args.demo, args.margin, args.frames, args.grow)
+        run(args.tier, task, args.demo, args.margin, args.frames, args.grow, args.widen)
 
 
 if __name__ == '__main__':

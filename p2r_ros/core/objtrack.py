@@ -55,6 +55,12 @@ DAMPING = 0.01
 DAMPING_FLOOR = 0.3
 #: At most this many model points per object (a regular subsample of the surface near its points).
 MAX_MODEL_POINTS = 2000
+#: With ``widen``: a model of fewer points than this is widened (:meth:`ObjectTracker._model`), so that its fit keeps
+#: :data:`MIN_PAIRS` with four fifths of the object covered (points bunched on a drawer's handle, which the gripper
+#: then takes) ...
+MIN_MODEL_POINTS = 10 * MIN_PAIRS
+#: ... to at most this many times its radius.
+MAX_WIDENING = 2.0
 #: The inner tracker's points moved further than this (m) in a frame: they left the object (its third start
 #: is not tried).
 MAX_INNER_STEP_M = 0.1
@@ -168,13 +174,14 @@ class ObjectTracker:
         use_agent_mask: keep the pixels of a frame's agent mask out of the fit.
         grow: the model takes in the surface that comes into view as the object moves (:meth:`_grow`): a door's
             edge as its face turns away, a drawer's sides as it opens.
+        widen: a model with fewer than :data:`MIN_MODEL_POINTS` points is widened (:meth:`_model`).
     """
 
     latency_frames = 0
 
     def __init__(self, inner: PointTracker, groups: np.ndarray, *, radius_px: int, min_depth: float,
                  max_depth: float, use_agent_mask: bool = True, hull_margin_px: int | None = None,
-                 grow: bool = False) -> None:
+                 grow: bool = False, widen: bool = False) -> None:
         self.inner = inner
         self.name = f'{inner.name}+objects'
         self.groups = np.asarray(groups, int)
@@ -183,6 +190,7 @@ class ObjectTracker:
         self.depth_range = (float(min_depth), float(max_depth))
         self.use_agent_mask = bool(use_agent_mask)
         self.grow = bool(grow)
+        self.widen = bool(widen)
         self._objects: dict[int, _Object] = {}
         self._members: dict[int, np.ndarray] = {}
         self._K: np.ndarray | None = None
@@ -216,18 +224,7 @@ class ObjectTracker:
         hide = self._hide(frame)
         for g in np.unique(self.groups[self.groups >= 0]):
             members = np.flatnonzero(self.groups == g)
-            region = region_near(pts[members], frame.depth, self.radius, tolerance=3 * FINE_TOLERANCE_M,
-                                 min_depth=lo, max_depth=hi)
-            if self.hull_margin is not None:
-                region &= hull_around(pts[members], region.shape, self.hull_margin)
-            rv, ru = np.nonzero(region)
-            spacing = max(1, int(np.ceil(np.sqrt(len(ru) / MAX_MODEL_POINTS))))
-            if len(ru) > MAX_MODEL_POINTS:
-                pick = np.linspace(0, len(ru) - 1, MAX_MODEL_POINTS).astype(int)
-                ru, rv = ru[pick], rv[pick]
-            X0, N0 = surface_at(frame.depth, K, ru, rv, min_depth=lo, max_depth=hi, hide=hide)
-            ok = np.isfinite(X0).all(axis=1) & np.isfinite(N0).all(axis=1)
-            X0, N0 = X0[ok], N0[ok]
+            X0, N0, spacing = self._model(pts[members], frame, hide)
             if len(X0) < MIN_PAIRS:
                 continue
             q = lift_points(frame.depth, K, pts[members], min_depth=lo, max_depth=hi)
@@ -238,6 +235,29 @@ class ObjectTracker:
             self._objects[int(g)] = obj
             self._members[int(g)] = members
             self.points_3d[members] = q
+
+    def _model(self, pts: np.ndarray, frame: Frame, hide: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, int]:
+        """An object's model from its points ``pts`` in the first frame: its surface points and normals, and their
+        pixel spacing. The surface within the radius of the points (and the margin of their hull); where that
+        has fewer than :data:`MIN_MODEL_POINTS`, both are widened by a pixel at a time, up to
+        :data:`MAX_WIDENING` times the radius."""
+        lo, hi = self.depth_range
+        widest = int(np.ceil(MAX_WIDENING * self.radius))
+        for extra in range(0, max(1, widest - self.radius + 1)):
+            region = region_near(pts, frame.depth, self.radius + extra, tolerance=3 * FINE_TOLERANCE_M,
+                                 min_depth=lo, max_depth=hi)
+            if self.hull_margin is not None:
+                region &= hull_around(pts, region.shape, self.hull_margin + extra)
+            rv, ru = np.nonzero(region)
+            spacing = max(1, int(np.ceil(np.sqrt(len(ru) / MAX_MODEL_POINTS))))
+            if len(ru) > MAX_MODEL_POINTS:
+                pick = np.linspace(0, len(ru) - 1, MAX_MODEL_POINTS).astype(int)
+                ru, rv = ru[pick], rv[pick]
+            X0, N0 = surface_at(frame.depth, self._K, ru, rv, min_depth=lo, max_depth=hi, hide=hide)
+            ok = np.isfinite(X0).all(axis=1) & np.isfinite(N0).all(axis=1)
+            if ok.sum() >= MIN_MODEL_POINTS or not self.widen:
+                break
+        return X0[ok], N0[ok], spacing
 
     def correct(self, which: np.ndarray, points: np.ndarray) -> None:
         """Move points ``which`` to ``points`` for the inner tracker (an object's points follow its pose; the
@@ -471,4 +491,5 @@ def object_tracker(inner: PointTracker, groups: np.ndarray | None, frame_width: 
     margin = int(round(config.object_model_margin * step))
     return ObjectTracker(inner, groups, radius_px=radius, min_depth=config.min_depth_m, max_depth=config.max_depth_m,
                          use_agent_mask=use_agent_mask, hull_margin_px=margin if margin < radius else None,
-                         grow=getattr(config, 'object_model_growth', False))
+                         grow=getattr(config, 'object_model_growth', False),
+                         widen=getattr(config, 'object_model_widen', False))
