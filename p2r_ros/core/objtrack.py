@@ -56,7 +56,7 @@ DAMPING_FLOOR = 0.3
 #: At most this many model points per object (a regular subsample of the surface near its points).
 MAX_MODEL_POINTS = 2000
 #: With ``widen``: a model of fewer points than this is widened (:meth:`ObjectTracker._model`), so that its fit keeps
-#: :data:`MIN_PAIRS` with four fifths of the object covered (points bunched on a drawer's handle, which the gripper
+#: :data:`MIN_PAIRS` with nine tenths of the object covered (points bunched on a drawer's handle, which the gripper
 #: then takes) ...
 MIN_MODEL_POINTS = 10 * MIN_PAIRS
 #: ... to at most this many times its radius.
