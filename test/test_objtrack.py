@@ -254,6 +254,37 @@ def test_on_the_bundled_door_the_model_takes_in_what_comes_into_view_and_follows
     assert on_door[seen].mean() > 0.95
 
 
+def test_on_the_bundled_drawer_a_small_model_is_widened_and_follows_the_pull():
+    """The bundled drawer's demo (128 px), its true drawer points (the seed grid's six on the moved body) tracked
+    with the model near them (object_model_margin 0.25): a model of about 60 points, the handle and little else,
+    which the gripper then covers, and the fit falls behind the pull (more than 5 px off at the end). With
+    object_model_widen it is widened to 100 points or more and ends within 2 px."""
+    from conftest import BAGS
+
+    from p2r_ros.bench.points import _load, oracle_tracker
+    from p2r_ros.core.demo import _demo_tracker
+    from p2r_ros.core.objtrack import MIN_MODEL_POINTS
+
+    frames, truth = _load(BAGS / 'drawer-open-v3' / 'demo_00')
+    h, w = frames[0].size
+    step = w / 32
+    v, u = np.mgrid[step / 2:h:step, step / 2:w:step]
+    grid = np.stack([u.ravel(), v.ravel()], axis=1).astype(np.float32)
+    body = truth.body_at(grid)
+    on = np.isin(body, truth.moved_bodies)
+    assert on.sum() >= 4
+    true = truth.tracks(grid[on])
+    last, size = {}, {}
+    for widen in (False, True):
+        cfg = scorer_config(object_tracker='icp', object_model_margin=0.25, object_model_widen=widen)
+        tracker = oracle_tracker(_demo_tracker(cfg), body[on], w, cfg, masks=True)
+        tracks, _ = track_sequence(tracker, frames, grid[on])
+        last[widen] = float(np.median(np.linalg.norm(tracks[-1] - true.tracks[-1], axis=1)))
+        (size[widen],) = [len(X) for X in tracker.models.values()]
+    assert size[False] < MIN_MODEL_POINTS <= size[True], size
+    assert last[False] > 5.0 and last[True] < 2.0, last
+
+
 def test_the_compiled_fit_is_numpys_and_is_compiled_ahead():
     """Offline scoring's numba fit gives numpy's tracks (to 1e-4 px), and warm_up compiled every type that the
     tracker passes it (a read-only depth view as the node's, an agent mask): none is compiled mid-episode."""
