@@ -12,7 +12,7 @@
     object_model_radius: 1.0
     object_model_margin: 4.0
     object_model_growth: false
-    object_model_widen: false
+    object_model_widen: true
     matcher: "sift"
     cross_view_matcher: "descriptors"
     view_warp: "auto"

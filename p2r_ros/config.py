@@ -120,10 +120,11 @@ SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
               'view as its object moves (a door\'s edge as its face turns away, a drawer\'s sides as it opens): '
               'pixels next to it, continuous with it in depth, that have moved 2 cm with the fit and left their '
               'first pixel. It needs object_model_margin (0.25) to move the door at all (docs/benchmark_findings.md).'),
-    ParamSpec('object_model_widen', False, 'object_tracker icp: a model of fewer than 100 points (its object\'s points '
+    ParamSpec('object_model_widen', True, 'object_tracker icp: a model of fewer than 100 points (its object\'s points '
               'bunched on a small part, as on a drawer\'s handle at 128 px) is widened a pixel at a time, radius and '
-              'margin together, up to twice the radius, so that its fit still holds with most of it covered '
-              '(docs/benchmark_findings.md).'),
+              'margin together, up to twice the radius, so that its fit still holds with most of it covered. On '
+              'tier A it takes the drawer\'s ranking from 0.18 to 0.61 (episode Spearman); no model of tier D is '
+              'that small (docs/benchmark_findings.md).'),
     ParamSpec('matcher', 'sift', 'Demo-to-rollout correspondence backend (sift measured best across the '
               'appearance gap, docs/benchmark_findings.md).', choices=MATCHERS),
     ParamSpec('cross_view_matcher', 'descriptors', 'The matcher where the demo\'s camera is not the rollout\'s and '

@@ -8,7 +8,7 @@ margin").
     python scripts/objtrack_models.py D door-open-v3 --frames --margin 0.25
     python scripts/objtrack_models.py D door-open-v3 --frames --grow     # the model grows (object_model_growth)
     python scripts/objtrack_models.py bags drawer-open-v3 --grow           # the bundled bags' demos
-    python scripts/objtrack_models.py A drawer-open-v3 --demo 2 --widen     # a small model widened (object_model_widen)
+    python scripts/objtrack_models.py A drawer-open-v3 --demo 2 --no-widen  # a small model not widened (object_model_widen)
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ def _angle(R: np.ndarray) -> float:
 
 
 def run(tier: str, task: str, demo: int, margins: list[float], frames_too: bool, grow: bool,
-        widen: bool = False) -> None:
+        widen: bool = True) -> None:
     data = Path(tier) if Path(tier).is_dir() else Path(f'.cache/bench/tier{tier}')
     frames, truth = _load(data / task / f'demo_{demo:02d}')
     seeds_cfg = scorer_config(object_tracker='icp')
@@ -117,7 +117,7 @@ def main() -> None:
                     help='object_model_margin values (4.0: as built, the hull adds nothing)')
     ap.add_argument('--frames', action='store_true', help='the fit frame by frame (one object)')
     ap.add_argument('--grow', action='store_true', help='with object_model_growth (purity: of the first model)')
-    ap.add_argument('--widen', action='store_true', help='with object_model_widen')
+    ap.add_argument('--no-widen', dest='widen', action='store_false', help='object_model_widen off')
     args = ap.parse_args()
     kernels.use_compiled()
     for task in args.tasks:
