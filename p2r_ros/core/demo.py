@@ -379,6 +379,11 @@ def _objects_tracked(frames: Sequence[Frame], sel: SeedSelection, config: Any) -
     tracker = object_tracker(_demo_tracker(config), sel.group[idx], frames[0].size[1], config,
                              use_agent_mask=bool(config.use_agent_mask))
     tracks, visible, tracks_3d = track_sequence(tracker, frames, sel.seeds[idx], with_3d=True)
+    held = _held_still(sel.tracks_3d[:, idx] if sel.tracks_3d is not None else None, tracks_3d, sel.group[idx])
+    if held.any():  # the fit held still an object that the selection saw move: its motion's tracks stay
+        tracks[:, held], visible[:, held] = sel.tracks[:, idx[held]], sel.visible[:, idx[held]]
+        tracks_3d[:, held] = sel.tracks_3d[:, idx[held]]
+        sel.counts['object_tracker_held_still'] = int(held.sum())
     sel.tracks = sel.tracks.copy()
     sel.visible = sel.visible.copy()
     sel.tracks[:, idx], sel.visible[:, idx] = tracks, visible
@@ -387,6 +392,34 @@ def _objects_tracked(frames: Sequence[Frame], sel: SeedSelection, config: Any) -
         sel.tracks_3d[:, idx] = np.where(np.isfinite(tracks_3d), tracks_3d, sel.tracks_3d[:, idx])
     sel.counts['object_tracked'] = int(len(idx))
     return sel
+
+
+#: The object tracker held an object still where it moved less than this share of what the rigid selection's
+#: motion moved it (:func:`_held_still`).
+MIN_TRACKED_MOTION_SHARE = 0.25
+
+
+def _held_still(selected: np.ndarray | None, tracked: np.ndarray, group: np.ndarray) -> np.ndarray:
+    """``(n,) bool``: the points of each object whose tracks by the object tracker (``tracked``, ``(H, n, 3)``)
+    move less than :data:`MIN_TRACKED_MOTION_SHARE` of what the rigid selection's motion moved them (``selected``,
+    ``(H, n, 3)``, None: nothing to compare, as for the departure selection's groups). The selection keeps only
+    objects it saw move, so a fit that holds one still has lost it (on the bundled drawer, two objects of one
+    drawer: the fit of one stayed 13.5 px behind, while the motion that found it ended within 1 px)."""
+    held = np.zeros(len(group), bool)
+    if selected is None:
+        return held
+
+    def reach(X: np.ndarray) -> float:
+        with np.errstate(invalid='ignore'):
+            d = np.nanmedian(np.linalg.norm(X - X[:1], axis=2), axis=1)
+        return float(np.nanmax(d)) if np.isfinite(d).any() else float('nan')
+
+    for g in np.unique(group):
+        m = group == g
+        moved, fitted = reach(selected[:, m]), reach(tracked[:, m])
+        if np.isfinite(moved) and np.isfinite(fitted) and fitted < MIN_TRACKED_MOTION_SHARE * moved:
+            held |= m
+    return held
 
 
 #: The departure selection is used when it keeps at least this many points.
