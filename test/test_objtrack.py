@@ -206,30 +206,39 @@ def test_the_point_trackers_step_is_not_tried_where_its_points_left_the_object()
     assert tracker._inner_motion(obj, frames[1], off, visible) is None
 
 
-def test_on_the_bundled_door_the_model_takes_in_what_comes_into_view_and_follows_the_swing():
-    """The bundled door's demo, its true door points (the seed grid's points on the moved body) tracked with the
-    model near them (object_model_margin 0.25). Its first-frame face turns away as the door swings 85 degrees: the
-    model as built falls behind and ends more than 4 px off; with object_model_growth it takes in the door's
-    surface that comes into view, none of what stays put, and ends within 2.5 px."""
+def _bundled_oracle_seeds(task: str):
+    """A bundled task's demo (frames, truth) and the oracle's seeds: the 32 x 32 grid's points on its moved bodies,
+    their bodies and their true tracks."""
     from conftest import BAGS
 
-    from p2r_ros.bench.points import _load, oracle_tracker
-    from p2r_ros.core.demo import _demo_tracker
-    from p2r_ros.core.geometry import project_points
+    from p2r_ros.bench.points import _load
 
-    frames, truth = _load(BAGS / 'door-open-v3' / 'demo_00')
+    frames, truth = _load(BAGS / task / 'demo_00')
     h, w = frames[0].size
     step = w / 32
     v, u = np.mgrid[step / 2:h:step, step / 2:w:step]
     grid = np.stack([u.ravel(), v.ravel()], axis=1).astype(np.float32)
     body = truth.body_at(grid)
     on = np.isin(body, truth.moved_bodies)
-    assert on.sum() >= 10
-    true = truth.tracks(grid[on])
+    return frames, truth, grid[on], body[on], truth.tracks(grid[on])
+
+
+def test_on_the_bundled_door_the_model_takes_in_what_comes_into_view_and_follows_the_swing():
+    """The bundled door's demo, its true door points (the seed grid's points on the moved body) tracked with the
+    model near them (object_model_margin 0.25). Its first-frame face turns away as the door swings 85 degrees: the
+    model as built falls behind and ends more than 4 px off; with object_model_growth it takes in the door's
+    surface that comes into view, none of what stays put, and ends within 2.5 px."""
+    from p2r_ros.bench.points import oracle_tracker
+    from p2r_ros.core.demo import _demo_tracker
+    from p2r_ros.core.geometry import project_points
+
+    frames, truth, seeds, bodies, true = _bundled_oracle_seeds('door-open-v3')
+    assert len(seeds) >= 10
+    w = frames[0].size[1]
     last = {}
     for grow in (False, True):
         cfg = scorer_config(object_tracker='icp', object_model_margin=0.25, object_model_growth=grow)
-        tracker = oracle_tracker(_demo_tracker(cfg), body[on], w, cfg, masks=True)
+        tracker = oracle_tracker(_demo_tracker(cfg), bodies, w, cfg, masks=True)
         first = {}
         start = tracker.start
 
@@ -237,7 +246,7 @@ def test_on_the_bundled_door_the_model_takes_in_what_comes_into_view_and_follows
             _start(frame, points)
             _first.update({g: len(X) for g, X in _tracker.models.items()})
         tracker.start = started
-        tracks, _ = track_sequence(tracker, frames, grid[on])
+        tracks, _ = track_sequence(tracker, frames, seeds)
         last[grow] = float(np.median(np.linalg.norm(tracks[-1] - true.tracks[-1], axis=1)))
         (g, model), = tracker.models.items()
         grown = model[first[g]:]
@@ -259,26 +268,18 @@ def test_on_the_bundled_drawer_a_small_model_is_widened_and_follows_the_pull():
     with the model near them (object_model_margin 0.25): a model of about 60 points, the handle and little else,
     which the gripper then covers, and the fit falls behind the pull (more than 5 px off at the end). With
     object_model_widen it is widened to 100 points or more and ends within 2 px."""
-    from conftest import BAGS
-
-    from p2r_ros.bench.points import _load, oracle_tracker
+    from p2r_ros.bench.points import oracle_tracker
     from p2r_ros.core.demo import _demo_tracker
     from p2r_ros.core.objtrack import MIN_MODEL_POINTS
 
-    frames, truth = _load(BAGS / 'drawer-open-v3' / 'demo_00')
-    h, w = frames[0].size
-    step = w / 32
-    v, u = np.mgrid[step / 2:h:step, step / 2:w:step]
-    grid = np.stack([u.ravel(), v.ravel()], axis=1).astype(np.float32)
-    body = truth.body_at(grid)
-    on = np.isin(body, truth.moved_bodies)
-    assert on.sum() >= 4
-    true = truth.tracks(grid[on])
+    frames, truth, seeds, bodies, true = _bundled_oracle_seeds('drawer-open-v3')
+    assert len(seeds) >= 4
+    w = frames[0].size[1]
     last, size = {}, {}
     for widen in (False, True):
         cfg = scorer_config(object_tracker='icp', object_model_margin=0.25, object_model_widen=widen)
-        tracker = oracle_tracker(_demo_tracker(cfg), body[on], w, cfg, masks=True)
-        tracks, _ = track_sequence(tracker, frames, grid[on])
+        tracker = oracle_tracker(_demo_tracker(cfg), bodies, w, cfg, masks=True)
+        tracks, _ = track_sequence(tracker, frames, seeds)
         last[widen] = float(np.median(np.linalg.norm(tracks[-1] - true.tracks[-1], axis=1)))
         (size[widen],) = [len(X) for X in tracker.models.values()]
     assert size[False] < MIN_MODEL_POINTS <= size[True], size
