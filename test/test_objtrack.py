@@ -292,17 +292,16 @@ def test_the_bundled_drawers_objects_keep_their_goals_and_its_successes_rank_fir
     fit holds one of them still, 13.5 px behind its end. The selection saw it move, so that object keeps its
     motion's tracks: every kept point ends within 2 px of the truth. Scored with it, the drawer's successful
     rollouts rank above its failed ones, from the demo's camera (corner3) and across to corner2 alike."""
-    from conftest import BAGS
+    from conftest import BAGS, bag_summary
 
+    from p2r_ros.bench.points import _load
     from p2r_ros.core import EpisodeScorer, prepare_demo
     from p2r_ros.io.bag import read_frames
-    from p2r_ros.sim.truth import read_truth
 
     cfg = scorer_config(object_tracker='icp')
-    path = BAGS / 'drawer-open-v3' / 'demo_00'
-    demo = prepare_demo(read_frames(path), cfg)
+    frames, truth = _load(BAGS / 'drawer-open-v3' / 'demo_00')
+    demo = prepare_demo(frames, cfg)
     assert demo.metadata['counts']['object_tracker_held_still'] >= 3
-    truth = read_truth(path)
     true = truth.tracks(demo.tracks_2d[0])
     assert np.isin(true.body, truth.moved_bodies).all()
     assert np.linalg.norm(demo.tracks_2d[-1] - true.tracks[-1], axis=1).max() < 2.0
@@ -310,7 +309,7 @@ def test_the_bundled_drawers_objects_keep_their_goals_and_its_successes_rank_fir
     rollouts = sorted((BAGS / 'drawer-open-v3').glob('rollout_*')) + sorted(
         (BAGS / 'corner2' / 'drawer-open-v3').glob('rollout_*'))
     returns = {p: scorer.score(read_frames(p)).episode_return for p in rollouts}
-    success = {p: bool(read_truth(p).summary['success']) for p in rollouts}
+    success = {p: bool(bag_summary(p)['success']) for p in rollouts}
     good = [returns[p] for p in rollouts if success[p]]
     bad = [returns[p] for p in rollouts if not success[p]]
     assert len(good) >= 2 and len(bad) >= 2
