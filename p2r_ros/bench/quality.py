@@ -45,6 +45,10 @@ METHODS: dict[str, tuple[str, dict[str, Any], str]] = {
                 'in the depth (object_tracker icp), in the demo and the rollouts'),
     'p2r_departure_icp': ('p2r', {'departure_check': True, 'object_tracker': 'icp'}, 'P2R with the departure check '
                           'and object_tracker icp'),
+    'p2r_icp_grow': ('p2r', {'object_tracker': 'icp', 'object_model_margin': 0.25, 'object_model_growth': True},
+                     'P2R with object_tracker icp, its model kept near its points and growing as its object turns'),
+    'p2r_departure_icp_grow': ('p2r', {'departure_check': True, 'object_tracker': 'icp', 'object_model_margin': 0.25,
+                                       'object_model_growth': True}, 'the same with the departure check'),
     'p2r_3d_nofilter': ('p2r', {'point_dims': 'auto', 'rigid_filter': False}, 'P2R with 3-D points, without the '
                         'rollout\'s rigid filter'),
     'p2r_ncc': ('p2r', {'matcher': 'ncc'}, 'P2R with the ncc matcher'),
