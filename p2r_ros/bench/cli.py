@@ -184,7 +184,8 @@ def main(argv: list[str] | None = None) -> int:
     fb.add_argument('--markdown', default=None)
     fb.add_argument('--plot', default=None, help='a PNG of success rate against k')
     fb.add_argument('--from-json', nargs='+', default=None, metavar='JSON',
-                    help='run nothing: the tables, mean and plot of earlier runs\' --json files together')
+                    help='run nothing: the tables, mean and plot of earlier runs\' --json files together (a task '
+                    'run again with other methods on the same dataset: one table with the methods of both)')
     sk = sub.add_parser('soak', help='the node in one long episode of 640x480 RGB-D: memory, loss, latency, return')
     sk.add_argument('--cache', default='.cache/bench/latency')
     sk.add_argument('--minutes', type=float, default=30.0, help='how long the episode runs (default 30)')
@@ -291,7 +292,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f'report: {write_report(tiers, Path(args.out), args.command, points, sources)}')
         return 0
     if args.cmd == 'filter-bc':
-        from p2r_ros.bench.filter_bc import DEFAULT_METHODS, Recipe, markdown, plot, run_task
+        from p2r_ros.bench.filter_bc import DEFAULT_METHODS, Recipe, markdown, merge_tasks, plot, run_task
         from p2r_ros.bench.quality import METHODS
 
         methods = tuple(args.methods or DEFAULT_METHODS)
@@ -300,7 +301,7 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f'unknown method(s) {", ".join(unknown)}; choose from {", ".join([*METHODS, "random"])}')
         t0 = time.monotonic()
         if args.from_json:
-            tasks = [t for f in args.from_json for t in json.loads(Path(f).read_text())['tasks']]
+            tasks = merge_tasks([t for f in args.from_json for t in json.loads(Path(f).read_text())['tasks']])
         else:
             tasks = [run_task(t, Path(args.data), episodes=args.episodes, ks=args.k, methods=methods,
                               eval_episodes=args.eval_episodes, workers=args.workers,

@@ -230,6 +230,33 @@ def run_task(task: str, data: Path, *, episodes: int = 100, ks: Sequence[int] = 
                         'total': time.monotonic() - t0}}
 
 
+#: What two runs of one task must agree on for their methods to share a table: the same dataset and evaluation.
+SAME_RUN_KEYS = ('episodes', 'successes', 'eval_episodes', 'eval_seeds', 'max_steps', 'recipe')
+
+
+def merge_tasks(tasks: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One entry per task from the entries of several runs (``--from-json``): a task run twice, with other
+    methods on the same dataset and evaluation, gets the methods of both (a method in both: the later run's).
+    Runs of one task that disagree on :data:`SAME_RUN_KEYS` are refused, since their figures do not compare."""
+    out: dict[str, dict[str, Any]] = {}
+    for t in tasks:
+        name = t['task']
+        if name not in out:
+            out[name] = {**t, 'methods': dict(t['methods']), 'seconds': dict(t['seconds'])}
+            continue
+        first = out[name]
+        differ = [k for k in SAME_RUN_KEYS if first.get(k) != t.get(k)]
+        if differ:
+            msg = (f'filter-bc: two runs of {name} differ in {", ".join(differ)} '
+                   f'({", ".join(f"{first.get(k)} against {t.get(k)}" for k in differ)}), so their methods do not '
+                   'share a table; pass the JSON files of one dataset and one evaluation')
+            raise P2RError(msg)
+        first['methods'].update(t['methods'])
+        first['policies_trained'] = first.get('policies_trained', 0) + t.get('policies_trained', 0)
+        first['seconds'] = {k: first['seconds'].get(k, 0.0) + v for k, v in t['seconds'].items()}
+    return list(out.values())
+
+
 def mean_table(tasks: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, float]]]:
     """Per method and k, the mean over tasks of the success rate and the precision."""
     out: dict[str, dict[str, dict[str, float]]] = {}
