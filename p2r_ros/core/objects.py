@@ -537,6 +537,10 @@ def _end_support(frames: Sequence[Frame], X0: np.ndarray, R: np.ndarray, t: np.n
     return float(np.mean(ratios)) if ratios else 0.0
 
 
+import os
+MOVING_FRAMES_ONLY = os.environ.get('P2R_MOVING_ONLY', '0') == '1'
+
+
 def _dominant_motion(X: np.ndarray, ok: np.ndarray, candidates: np.ndarray, threshold: np.ndarray,
                      rng: np.random.Generator, *, hypotheses: int = 256, neighbours: int = 12) -> np.ndarray:
     """``(N,) bool``: the largest set of candidates that move with one rigid motion through the demo.
@@ -577,8 +581,15 @@ def _dominant_motion(X: np.ndarray, ok: np.ndarray, candidates: np.ndarray, thre
             continue
         pred = np.einsum('bij,nj->bni', R, P0[seen]) + t[:, None]
         close = np.linalg.norm(pred - X[f, idx][seen][None], axis=2) < thr[seen][None]
-        agree[np.ix_(hv, np.flatnonzero(seen))] += close
-        both[np.ix_(hv, np.flatnonzero(seen))] += 1
+        if MOVING_FRAMES_ONLY:
+            # Only frames where the motion moves the candidate: a still point agrees with any motion
+            # while that motion has not moved yet, and the background would join every late motion.
+            away = np.linalg.norm(pred - P0[seen][None], axis=2) >= thr[seen][None]
+            agree[np.ix_(hv, np.flatnonzero(seen))] += close & away
+            both[np.ix_(hv, np.flatnonzero(seen))] += away
+        else:
+            agree[np.ix_(hv, np.flatnonzero(seen))] += close
+            both[np.ix_(hv, np.flatnonzero(seen))] += 1
     members = (both >= 3) & (agree >= 0.6 * np.maximum(both, 1))
     score = members.sum(axis=1)
     score[moved < np.median(thr)] = 0  # a motion that does not move is the background's
