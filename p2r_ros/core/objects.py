@@ -538,7 +538,9 @@ def _end_support(frames: Sequence[Frame], X0: np.ndarray, R: np.ndarray, t: np.n
 
 
 import os
-MOVING_FRAMES_ONLY = os.environ.get('P2R_MOVING_ONLY', '0') == '1'
+#: Experiment switch (P2R_AGREE_MOVED=1): a candidate agrees with a motion only if it also agrees in the frames
+#: where that motion moves it.
+AGREE_WHERE_MOVED = os.environ.get('P2R_AGREE_MOVED', '0') == '1'
 
 
 def _dominant_motion(X: np.ndarray, ok: np.ndarray, candidates: np.ndarray, threshold: np.ndarray,
@@ -564,6 +566,8 @@ def _dominant_motion(X: np.ndarray, ok: np.ndarray, candidates: np.ndarray, thre
     triples = np.stack([first, near[first, others[:, 0]], near[first, others[:, 1]]], axis=1)  # (h, 3)
     agree = np.zeros((hypotheses, n), int)
     both = np.zeros((hypotheses, n), int)
+    agree_moved = np.zeros((hypotheses, n), int)
+    both_moved = np.zeros((hypotheses, n), int)
     moved = np.zeros(hypotheses)
     thr = threshold[idx]
     okc = ok[:, idx]
@@ -581,16 +585,15 @@ def _dominant_motion(X: np.ndarray, ok: np.ndarray, candidates: np.ndarray, thre
             continue
         pred = np.einsum('bij,nj->bni', R, P0[seen]) + t[:, None]
         close = np.linalg.norm(pred - X[f, idx][seen][None], axis=2) < thr[seen][None]
-        if MOVING_FRAMES_ONLY:
-            # Only frames where the motion moves the candidate: a still point agrees with any motion
-            # while that motion has not moved yet, and the background would join every late motion.
-            away = np.linalg.norm(pred - P0[seen][None], axis=2) >= thr[seen][None]
-            agree[np.ix_(hv, np.flatnonzero(seen))] += close & away
-            both[np.ix_(hv, np.flatnonzero(seen))] += away
-        else:
-            agree[np.ix_(hv, np.flatnonzero(seen))] += close
-            both[np.ix_(hv, np.flatnonzero(seen))] += 1
+        away = np.linalg.norm(pred - P0[seen][None], axis=2) >= thr[seen][None]  # the motion moves it here
+        cells = np.ix_(hv, np.flatnonzero(seen))
+        agree[cells] += close
+        both[cells] += 1
+        agree_moved[cells] += close & away
+        both_moved[cells] += away
     members = (both >= 3) & (agree >= 0.6 * np.maximum(both, 1))
+    if AGREE_WHERE_MOVED:
+        members &= (both_moved >= 2) & (agree_moved >= 0.6 * np.maximum(both_moved, 1))
     score = members.sum(axis=1)
     score[moved < np.median(thr)] = 0  # a motion that does not move is the background's
     best = int(np.argmax(score))
