@@ -286,11 +286,30 @@ def test_on_the_bundled_drawer_a_small_model_is_widened_and_follows_the_pull():
     assert last[False] > 5.0 and last[True] < 2.0, last
 
 
+def test_an_object_the_fit_holds_still_is_told_from_one_it_follows():
+    """Two objects that the selection's motions move 10 cm: the object tracker follows the first (8 cm) and holds
+    the second within 1 cm of its start, so only the second's points are held still; without the selection's
+    motions (the departure selection's groups) nothing is."""
+    from p2r_ros.core.demo import _held_still
+
+    H = 20
+    ramp = np.linspace(0.0, 1.0, H)[:, None, None]
+    start = np.zeros((1, 6, 3)) + [0.0, 0.0, 1.0]
+    selected = start + ramp * [0.1, 0.0, 0.0]
+    tracked = selected.copy()
+    tracked[:, :3] = start[:, :3] + ramp * [0.08, 0.0, 0.0]
+    tracked[:, 3:] = start[:, 3:] + ramp * [0.0, 0.01, 0.0]
+    tracked[5, 3] = np.nan  # a frame where the fit did not see the point
+    group = np.array([0, 0, 0, 1, 1, 1])
+    assert _held_still(selected, tracked, group).tolist() == [False] * 3 + [True] * 3
+    assert not _held_still(None, tracked, group).any()
+
+
 @pytest.mark.slow
-def test_the_bundled_drawers_objects_keep_their_goals_and_its_successes_rank_first():
-    """The bundled drawer's demo with object_tracker icp: the rigid selection finds the drawer as two objects, and the
-    fit holds one of them still, 13.5 px behind its end. The selection saw it move, so that object keeps its
-    motion's tracks: every kept point ends within 2 px of the truth. Scored with it, the drawer's successful
+def test_the_bundled_drawers_object_keeps_its_goal_and_its_successes_rank_first():
+    """The bundled drawer's demo with object_tracker icp: the rigid selection keeps the drawer as one object of 43
+    points (before a candidate had to agree with a motion where that motion moves it, it kept two of 13, and the fit
+    held one of them still), and every kept point ends within 2 px of the truth. Scored with it, the drawer's successful
     rollouts rank above its failed ones, from the demo's camera (corner3) and across to corner2 alike."""
     from conftest import BAGS, bag_summary
 
@@ -301,7 +320,9 @@ def test_the_bundled_drawers_objects_keep_their_goals_and_its_successes_rank_fir
     cfg = scorer_config(object_tracker='icp')
     frames, truth = _load(BAGS / 'drawer-open-v3' / 'demo_00')
     demo = prepare_demo(frames, cfg)
-    assert demo.metadata['counts']['object_tracker_held_still'] >= 3
+    counts = demo.metadata['counts']
+    assert counts['kept'] >= 30 and counts['rigid_objects'] - counts['rigid_backward_rejected'] == 1, counts
+    assert counts.get('object_tracker_held_still', 0) == 0, counts
     true = truth.tracks(demo.tracks_2d[0])
     assert np.isin(true.body, truth.moved_bodies).all()
     assert np.linalg.norm(demo.tracks_2d[-1] - true.tracks[-1], axis=1).max() < 2.0

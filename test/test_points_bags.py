@@ -19,9 +19,6 @@ MISSES = {
     # The button moves 5 px, under the gripper: no rigid motion is seen, and the depth never shows its cap
     # leaving (the gripper covers it while it moves) (docs/benchmark_findings.md).
     'button-press-topdown-v3': 'the button moves a few pixels under the gripper: no rigid motion, no departure',
-    # Both rigid objects found fail the backward check, and the motion selection keeps the arm's dragged
-    # points (precision 0.31); the departure check keeps the cabinet's door (below).
-    'kitchen/slide-cabinet': 'the rigid objects are rejected: fallback to the motion selection',
 }
 
 

@@ -88,6 +88,28 @@ def test_rigid_selection_finds_the_moving_object_of_a_synthetic_rgbd_demo():
     np.testing.assert_allclose(np.median(moved, axis=0), truth[-1] - truth[0], atol=1.0)
 
 
+def test_the_trajectory_ransac_leaves_still_points_out_of_a_motion_that_moves_late():
+    """An object still for 30 frames, then pulled 6 cm in 10 (a drawer under the gripper), beside still points that
+    a tracker dragged for two frames each, as the arm passed them: all are candidates. The still points lie where
+    the object's motion puts them in 3 frames of 4, but in none of the frames where that motion moves them, so
+    they are not its members (they were, when every frame counted alike); the object's points are."""
+    from p2r_ros.core.objects import _dominant_motion
+
+    rng = np.random.default_rng(0)
+    H = 40
+    obj = rng.uniform(-0.03, 0.03, size=(12, 3)) + [0.0, 0.0, 1.0]
+    still = rng.uniform(-0.05, 0.05, size=(30, 3)) + [0.0, 0.0, 1.0]
+    pull = np.clip((np.arange(H) - 29) / 10.0, 0.0, 1.0)[:, None] * [0.06, 0.0, 0.0]  # (H, 3)
+    X = np.concatenate([obj[None] + pull[:, None], np.repeat(still[None], H, axis=0)], axis=1)
+    for i in range(12, X.shape[1]):  # each dragged for two frames as the arm passes it, in its own direction
+        f = rng.integers(1, H - 2)
+        X[f:f + 2, i] += rng.normal(size=3) * 0.02
+    X += rng.normal(scale=0.001, size=X.shape)
+    ok = np.ones(X.shape[:2], bool)
+    members = _dominant_motion(X, ok, np.ones(X.shape[1], bool), np.full(X.shape[1], 0.01), np.random.default_rng(1))
+    assert members[:12].all() and not members[12:].any(), np.flatnonzero(members)
+
+
 def test_an_affine_fit_to_points_along_a_line_stays_finite():
     """Points on a line (a thin drawer front seen edge-on) leave an affine fit free across the line: it is a
     similarity there, and a group's other points stay near their measured motion."""

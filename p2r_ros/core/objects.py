@@ -537,12 +537,6 @@ def _end_support(frames: Sequence[Frame], X0: np.ndarray, R: np.ndarray, t: np.n
     return float(np.mean(ratios)) if ratios else 0.0
 
 
-import os
-#: Experiment switch (P2R_AGREE_MOVED=1): a candidate agrees with a motion only if it also agrees in the frames
-#: where that motion moves it.
-AGREE_WHERE_MOVED = os.environ.get('P2R_AGREE_MOVED', '0') == '1'
-
-
 def _dominant_motion(X: np.ndarray, ok: np.ndarray, candidates: np.ndarray, threshold: np.ndarray,
                      rng: np.random.Generator, *, hypotheses: int = 256, neighbours: int = 12) -> np.ndarray:
     """``(N,) bool``: the largest set of candidates that move with one rigid motion through the demo.
@@ -550,8 +544,9 @@ def _dominant_motion(X: np.ndarray, ok: np.ndarray, candidates: np.ndarray, thre
     RANSAC over whole tracks: a hypothesis is the motion of three nearby candidates (one drawn at
     random, two among its ``neighbours`` nearest in the first frame), fitted in every frame where
     the three are seen; a candidate agrees with it when it lies within ``threshold`` of where the
-    motion puts it in at least 60% (and 3) of the frames both are seen in. Hypotheses that do not
-    move are skipped. The hypothesis most candidates agree with wins.
+    motion puts it in at least 60% (and 3) of the frames both are seen in, and in at least 60% (and 2)
+    of those where the motion moves it (by ``threshold`` or more). Hypotheses that do not move are
+    skipped. The hypothesis most candidates agree with wins.
     """
     H, N = ok.shape
     idx = np.flatnonzero(candidates)
@@ -592,8 +587,9 @@ def _dominant_motion(X: np.ndarray, ok: np.ndarray, candidates: np.ndarray, thre
         agree_moved[cells] += close & away
         both_moved[cells] += away
     members = (both >= 3) & (agree >= 0.6 * np.maximum(both, 1))
-    if AGREE_WHERE_MOVED:
-        members &= (both_moved >= 2) & (agree_moved >= 0.6 * np.maximum(both_moved, 1))
+    # ... and in the frames where the motion moves it: a still point lies where a late motion puts it in every
+    # frame before that motion starts, and the background next to a drawer would join the drawer's pull.
+    members &= (both_moved >= 2) & (agree_moved >= 0.6 * np.maximum(both_moved, 1))
     score = members.sum(axis=1)
     score[moved < np.median(thr)] = 0  # a motion that does not move is the background's
     best = int(np.argmax(score))
