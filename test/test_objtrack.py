@@ -306,18 +306,21 @@ def test_an_object_the_fit_holds_still_is_told_from_one_it_follows():
 
 
 @pytest.mark.slow
-def test_the_bundled_drawers_object_keeps_its_goal_and_its_successes_rank_first():
-    """The bundled drawer's demo with object_tracker icp: the rigid selection keeps the drawer as one object of 43
-    points (before a candidate had to agree with a motion where that motion moves it, it kept two of 13, and the fit
-    held one of them still), and every kept point ends within 2 px of the truth. Scored with it, the drawer's successful
-    rollouts rank above its failed ones, from the demo's camera (corner3) and across to corner2 alike."""
+@pytest.mark.parametrize('objects', ['none', 'icp'])
+def test_the_bundled_drawers_object_keeps_its_goal_and_its_successes_rank_first(objects):
+    """The bundled drawer's demo, with the default object_tracker and with icp: the rigid selection keeps the drawer
+    as one object of 43 points (before a candidate had to agree with a motion where that motion moves it, it kept two
+    of 13, and the icp fit held one of them still), and every kept point ends within 2 px of the truth with icp,
+    3.5 px with the selection's own motion (the default). Scored with
+    it, the drawer's successful rollouts rank above its failed ones, from the demo's camera (corner3) and across to
+    corner2 alike (the default ranked corner2's failed rollout_003 first, before)."""
     from conftest import BAGS, bag_summary
 
     from p2r_ros.bench.points import _load
     from p2r_ros.core import EpisodeScorer, prepare_demo
     from p2r_ros.io.bag import read_frames
 
-    cfg = scorer_config(object_tracker='icp')
+    cfg = scorer_config(object_tracker=objects)
     frames, truth = _load(BAGS / 'drawer-open-v3' / 'demo_00')
     demo = prepare_demo(frames, cfg)
     counts = demo.metadata['counts']
@@ -325,7 +328,7 @@ def test_the_bundled_drawers_object_keeps_its_goal_and_its_successes_rank_first(
     assert counts.get('object_tracker_held_still', 0) == 0, counts
     true = truth.tracks(demo.tracks_2d[0])
     assert np.isin(true.body, truth.moved_bodies).all()
-    assert np.linalg.norm(demo.tracks_2d[-1] - true.tracks[-1], axis=1).max() < 2.0
+    assert np.linalg.norm(demo.tracks_2d[-1] - true.tracks[-1], axis=1).max() < {'none': 3.5, 'icp': 2.0}[objects]
     scorer = EpisodeScorer(demo, cfg)
     rollouts = sorted((BAGS / 'drawer-open-v3').glob('rollout_*')) + sorted(
         (BAGS / 'corner2' / 'drawer-open-v3').glob('rollout_*'))
