@@ -311,9 +311,9 @@ def test_the_bundled_drawers_object_keeps_its_goal_and_its_successes_rank_first(
     """The bundled drawer's demo, with the default object_tracker and with icp: the rigid selection keeps the drawer
     as one object of 43 points (before a candidate had to agree with a motion where that motion moves it, it kept two
     of 13, and the icp fit held one of them still), and every kept point ends within 2 px of the truth with icp,
-    3.5 px with the selection's own motion (the default). Scored with
-    it, the drawer's successful rollouts rank above its failed ones, from the demo's camera (corner3) and across to
-    corner2 alike (the default ranked corner2's failed rollout_003 first, before)."""
+    3.5 px with the selection's own motion (the default). Scored with it, the drawer's successful rollouts rank
+    above its failed ones, from the demo's camera (corner3) and across to corner2 alike (the default ranked
+    corner2's failed rollout_003 first, before)."""
     from conftest import BAGS, bag_summary
 
     from p2r_ros.bench.points import _load
