@@ -305,6 +305,38 @@ def test_an_object_the_fit_holds_still_is_told_from_one_it_follows():
     assert not _held_still(None, tracked, group).any()
 
 
+def test_an_object_the_demos_fit_held_still_is_left_to_the_point_tracker_in_the_rollouts(monkeypatch):
+    """Where the object tracker held an object still in the demo, it cannot follow that object from these points
+    (tier A's door: the gripper covers them while it pulls); the demo names it, and a rollout's points on it are
+    tracked by the point tracker (its rigid filter still holds them to one motion). The synthetic door is followed:
+    nothing is held, and the rollout fits it."""
+    from p2r_ros.core import EpisodeScorer, demo as demo_module, prepare_demo
+    from p2r_ros.core.rigid import RigidFilter
+
+    frames, _ = door_episode(0.6, mask=True)
+    rollout = door_episode(0.45)[0]
+    cfg = scorer_config(grid_size=16, object_tracker='icp')
+    followed = prepare_demo(frames, cfg)
+    assert followed.metadata['object_tracker_held_groups'] == []
+    scorer = EpisodeScorer(followed, cfg)
+    scorer.start(rollout[0])
+    assert isinstance(scorer._tracker, ObjectTracker)
+    scorer.abort()
+
+    monkeypatch.setattr(demo_module, '_held_still', lambda selected, tracked, group: np.ones(len(group), bool))
+    held = prepare_demo(frames, cfg)
+    groups = sorted(set(held.groups[held.groups >= 0].tolist()))
+    assert held.metadata['object_tracker_held_groups'] == groups and groups
+    assert held.metadata['counts']['object_tracker_held_still'] == held.num_points
+    scorer = EpisodeScorer(held, cfg)
+    scorer.start(rollout[0])
+    assert not isinstance(scorer._tracker, ObjectTracker)
+    assert isinstance(scorer._filter, RigidFilter)
+    for f in rollout[1:]:
+        assert np.isfinite(scorer.step(f))
+    assert np.isfinite(scorer.end().episode_return)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize('objects', ['none', 'icp'])
 def test_the_bundled_drawers_object_keeps_its_goal_and_its_successes_rank_first(objects):

@@ -247,6 +247,8 @@ class SeedSelection:
         group: ``(N,) int`` the object each kept seed lies on (0, 1, ...; -1 for others), or None
             when the selection does not know objects (``point_selection: motion``).
         tracks_3d: ``(H, N, 3)`` metres where the selection knows them (NaN elsewhere), or None.
+        held_groups: the groups that the object tracker held still in the demo (:func:`_held_still`): it cannot
+            follow them from these points, and leaves them to the point tracker in the rollouts too.
     """
 
     seeds: np.ndarray
@@ -256,6 +258,7 @@ class SeedSelection:
     counts: dict[str, int]
     group: np.ndarray | None = None
     tracks_3d: np.ndarray | None = None
+    held_groups: tuple[int, ...] = ()
 
 
 def changed_region(frames: Sequence[Frame], config: Any) -> np.ndarray:
@@ -384,6 +387,7 @@ def _objects_tracked(frames: Sequence[Frame], sel: SeedSelection, config: Any) -
         tracks[:, held], visible[:, held] = sel.tracks[:, idx[held]], sel.visible[:, idx[held]]
         tracks_3d[:, held] = sel.tracks_3d[:, idx[held]]
         sel.counts['object_tracker_held_still'] = int(held.sum())
+        sel.held_groups = tuple(int(g) for g in np.unique(sel.group[idx[held]]))
     sel.tracks = sel.tracks.copy()
     sel.visible = sel.visible.copy()
     sel.tracks[:, idx], sel.visible[:, idx] = tracks, visible
@@ -583,6 +587,8 @@ def demo_from_selection(frames: Sequence[Frame], sel: SeedSelection, config: Any
         'stamps_ns': [int(f.stamp_ns) for f in frames],
         'dims': 3 if use_3d and tracks_3d is not None else 2,
         'seed_index': np.flatnonzero(keep).tolist(),
+        # The objects that the object tracker held still here: the rollouts leave them to the point tracker.
+        'object_tracker_held_groups': [int(g) for g in sel.held_groups],
         'camera_frame': str(frames[0].camera_frame or ''),  # which camera filmed it (the colour frame_id)
     }
     return DemoTracks(

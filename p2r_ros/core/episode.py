@@ -272,8 +272,11 @@ class EpisodeScorer:
         if tracker is None:
             tracker = make_tracker(self.config)
             if demo.groups is not None and frame.has_3d:
-                # object_tracker icp: the matched points of each demo object (the alignment's inliers) move as one.
-                tracker = object_tracker(tracker, np.where(used, demo.groups, -1), w, self.config,
+                # object_tracker icp: the matched points of each demo object (the alignment's inliers) move as one;
+                # not those of an object that the fit held still in the demo (it loses that object from these
+                # points: the gripper covers them, docs/benchmark_findings.md), which the point tracker follows.
+                held = np.isin(demo.groups, demo.metadata.get('object_tracker_held_groups', []))
+                tracker = object_tracker(tracker, np.where(used & ~held, demo.groups, -1), w, self.config,
                                          use_agent_mask=bool(self.config.agent_occlusion))
             elif tracks_objects(self.config, demo.groups):
                 warnings += (f'object_tracker is icp but this rollout\'s first frame has no depth or intrinsics: its '
