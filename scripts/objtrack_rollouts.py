@@ -1,5 +1,5 @@
 """Rollout by rollout, one demo's kept points tracked by the point tracker alone and by the object tracker
-(docs/benchmark_findings.md, "Where the fit loses tier A's kept door"). For each rollout: the success flag, and for
+(docs/benchmark_findings.md, "The rollouts leave an object the demo's fit held still to the point tracker"). For each rollout: the success flag, and for
 ``object_tracker`` none and icp the episode return and the median error (px, the rollout's own) of the scored points
 in the last frame against the truth, beside their true motion; for icp also the object model's size, the share of
 its first-frame pixels on a moved body (purity), and the same end error when the fit starts from the kept points'
@@ -22,14 +22,14 @@ from p2r_ros.bench.metrics import average_precision, spearman
 from p2r_ros.bench.points import _load, oracle_tracker
 from p2r_ros.config import scorer_config
 from p2r_ros.core import kernels
-from p2r_ros.core.demo import prepare_demo, select_seeds
+from p2r_ros.core.demo import demo_from_selection, demo_uses_3d, select_seeds
 from p2r_ros.core.episode import EpisodeScorer
 from p2r_ros.core.geometry import project_points
 from p2r_ros.core.track import make_tracker, track_sequence
 from p2r_ros.sim.dataset import read_summary
 
 
-def _score(scorer: EpisodeScorer, frames: list) -> tuple[float, np.ndarray, np.ndarray]:
+def _score(scorer: EpisodeScorer, frames: list) -> tuple[float, np.ndarray, object]:
     """The episode's return, the scored 2-D points ``(T, n, 2)``, and the tracker (the object tracker, if any)."""
     start = scorer.start(frames[0])
     pts = [start.matched_points.copy()]
@@ -69,11 +69,11 @@ def main() -> None:
     root = Path(f'.cache/bench/tier{args.tier}') / args.task
     frames, truth = _load(root / args.demo)
     configs = {name: scorer_config({**overrides, 'object_tracker': name}) for name in ('none', 'icp')}
-    demo = prepare_demo(frames, configs['icp'])
+    sel = select_seeds(frames, configs['icp'])  # the demo's selection, once: its seeds give the oracle's too
+    demo = demo_from_selection(frames, sel, configs['icp'], use_3d=demo_uses_3d(frames, configs['icp']))
     held = demo.metadata['object_tracker_held_groups']
     if args.fit_held:
         demo.metadata['object_tracker_held_groups'] = []
-    sel = select_seeds(frames, configs['icp'])
     grid = np.arange(len(sel.seeds)) < configs['icp'].grid_size ** 2
     oracle_seeds = sel.seeds[np.isin(truth.body_at(sel.seeds), truth.moved_bodies) & grid]
     on = np.isin(truth.body_at(demo.tracks_2d[0]), truth.moved_bodies)
