@@ -173,6 +173,12 @@ SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
               '(rigid in 3-D, affine in the image for 2-D points; fitted each frame to the points tracked well), '
               'and track lost points on from there. Needs a demo whose points know their objects '
               '(point_selection rigid).'),
+    ParamSpec('object_placement', False, 'At an episode\'s start, where demo and rollout have depth (one camera): '
+              'each demo object is found in the rollout\'s first frame by its colours and fitted to the depth '
+              '(ICP), and its matched points are put where that pose puts them. Needs a demo whose points know '
+              'their objects (point_selection rigid); see docs/benchmark_findings.md.'),
+    ParamSpec('object_placement_radius', 3.0, 'object_placement: the object\'s model and template are its '
+              'demo surface within this many seed-grid steps of its points.', low=0.25, high=16.0),
     ParamSpec('rigid_filter_threshold_m', 0.02, 'A tracked point farther than this from its object\'s fitted '
               'motion is taken for lost (dragged off, hidden, or in a depth hole).', low=0.001, high=1.0,
               unit='m'),

@@ -21,6 +21,7 @@ from p2r_ros.core import kernels
 from p2r_ros.core.align import Alignment, fit_alignment, resolve_alignment
 from p2r_ros.core.geometry import lift_points, project_points, valid_depth_fraction
 from p2r_ros.core.objtrack import object_tracker, tracks_objects
+from p2r_ros.core.placement import place_objects
 from p2r_ros.core.rigid import RigidFilter
 from p2r_ros.core.match import MatchResult, PointMatcher, make_matcher
 from p2r_ros.core.reward import RunningSum, make_reward
@@ -258,6 +259,7 @@ class EpisodeScorer:
         h, w = frame.size
         matched[:, 0] = np.clip(matched[:, 0], 0, w - 1)
         matched[:, 1] = np.clip(matched[:, 1], 0, h - 1)
+        self._place_objects(demo, frame, matched)
         if dims == 3:
             x0 = lift_points(frame.depth, frame.K, matched, min_depth=self.config.min_depth_m,
                              max_depth=self.config.max_depth_m)
@@ -306,6 +308,20 @@ class EpisodeScorer:
         self.visible = np.ones(len(matched), bool)
         reward = self._score(x0, frame.stamp_ns)
         return StartResult(reward, matched, self._confidence, alignment, dims, warnings, matcher_name)
+
+    def _place_objects(self, demo: DemoTracks, frame: Frame, matched: np.ndarray) -> None:
+        """``object_placement``: each demo object's matched points moved, in place in ``matched``, to where the
+        object is found in the rollout's first frame (:func:`p2r_ros.core.placement.place_objects`). Only with
+        the demo's own camera, and depth on both sides."""
+        if (not self.config.object_placement or demo is not self.demo or demo.groups is None or not frame.has_3d
+                or demo.first_depth is None or demo.K is None or self.other_camera(frame)):
+            return
+        radius = int(np.ceil(self.config.object_placement_radius * frame.size[1] / self.config.grid_size))
+        placed, _ = place_objects(demo.first_rgb, demo.first_depth, demo.K, demo.tracks_2d[0], demo.groups,
+                                  frame.rgb, frame.depth, frame.K, matched, radius_px=radius,
+                                  depth_range=(self.config.min_depth_m, self.config.max_depth_m),
+                                  demo_hide=demo.first_agent_mask)
+        matched[:] = placed
 
     def _size_check(self, demo: DemoTracks, frame: Frame, dims: int) -> tuple[str, ...]:
         """The warning for a rollout of another image size than the demo's: it is scored all the same."""

@@ -460,17 +460,25 @@ class ObjectTracker:
 
     def _icp(self, obj: _Object, depth: np.ndarray, hide: np.ndarray | None, R: np.ndarray,
              t: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-        """One coarse-to-fine point-to-plane fit from ``(R, t)`` (:func:`p2r_ros.core.kernels.icp_fit`): the pose
-        and its score (-inf where it failed)."""
-        lo, hi = self.depth_range
-        ref = np.nan if obj.ref_trace is None else obj.ref_trace
-        R, t, score, ref = kernels.icp_fit(obj.X0, obj.N0, depth, _NO_MASK if hide is None else hide, self._K,
-                                           np.ascontiguousarray(R, np.float64), np.asarray(t, np.float64), lo, hi,
-                                           ref, _TOLERANCES, MIN_NORMAL_COSINE, MIN_PAIRS, DAMPING, DAMPING_FLOOR,
-                                           MAX_ROTATION_STEP)
+        """One fit of ``obj`` from ``(R, t)`` (:func:`fit_pose`), which keeps the object's damping reference."""
+        R, t, score, ref = fit_pose(obj.X0, obj.N0, depth, self._K, R, t, depth_range=self.depth_range, hide=hide,
+                                    ref_trace=obj.ref_trace)
         if np.isfinite(ref):
             obj.ref_trace = float(ref)
         return R, t, score
+
+
+def fit_pose(X0: np.ndarray, N0: np.ndarray, depth: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray, *,
+             depth_range: tuple[float, float], hide: np.ndarray | None = None,
+             ref_trace: float | None = None) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """One coarse-to-fine point-to-plane fit of a model (points ``X0``, normals ``N0``) to ``depth`` from ``(R, t)``
+    (:func:`p2r_ros.core.kernels.icp_fit`): the pose, its score (the pairs, less the model points the camera sees
+    through; -inf where it failed), and the damping reference (NaN ``ref_trace``: set by this fit)."""
+    lo, hi = depth_range
+    ref = np.nan if ref_trace is None else ref_trace
+    return kernels.icp_fit(X0, N0, depth, _NO_MASK if hide is None else hide, np.asarray(K, np.float64),
+                           np.ascontiguousarray(R, np.float64), np.asarray(t, np.float64), lo, hi, ref, _TOLERANCES,
+                           MIN_NORMAL_COSINE, MIN_PAIRS, DAMPING, DAMPING_FLOOR, MAX_ROTATION_STEP)
 
 
 def tracks_objects(config: Any, groups: np.ndarray | None) -> bool:

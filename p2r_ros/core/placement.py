@@ -1,0 +1,141 @@
+"""Where each demo object lies in a rollout's first frame: found by its appearance, fitted to the depth.
+
+A matcher carries each demo point by the features around it. On a textureless object (a window's sash, a
+drawer's front) the features around it lie on the table and the walls, which do not move with the object
+from one scene to the next, so all of its points are carried by the background's motion: on tier A's window
+they landed 5-20 px off in half the rollouts (docs/benchmark_findings.md). The demo's selection knows which
+points lie on one rigid object, and an RGB-D demo sees that object's surface. So, per object:
+
+1. its surface near its points in the demo's first frame is a model (points, normals) and a template (the
+   colours of those pixels);
+2. the template is searched for over the whole rollout frame (masked squared difference), which finds the
+   object wherever it was put, whatever the features around it;
+3. the model is fitted to the rollout's depth by point-to-plane ICP (:func:`p2r_ros.core.objtrack.fit_pose`)
+   from three starts: where the template was found, where the matches put it (their median step), and the
+   matches' robust rigid fit; the fit that explains most of the model wins, among those that explain at least
+   :data:`MIN_SCORE_SHARE` of it and whose colours agree with the demo's (:data:`MAX_COLOUR_DIFFERENCE`);
+4. every point of the object is put where that pose puts it.
+
+At the start, the object is rigid as a whole with what it is mounted on (a closed door with its frame), so the
+model may take in more around the points than the tracker's (``object_placement_radius``).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from p2r_ros.core.geometry import lift_points, project_points
+from p2r_ros.core.objtrack import FINE_TOLERANCE_M, MAX_MODEL_POINTS, fit_pose, region_near, surface_at
+from p2r_ros.core.rigid import ransac_rigid
+
+#: The chosen fit must pair at least this share of the model with the rollout's surface (less what it sees
+#: through), or the object is left where the matches put it.
+MIN_SCORE_SHARE = 0.5
+#: ... and its colours must agree with the demo's where the pose puts them: their median difference (0-255, the
+#: mean over channels) at most this. A plain face fits any plane in the depth (a drawer's front the cabinet's);
+#: its colours tell it from them. It assumes the demo's lighting.
+MAX_COLOUR_DIFFERENCE = 32.0
+#: The template search runs on frames scaled to at most this many pixels on their longer side (the fit to
+#: the depth then gives the sub-pixel pose).
+SEARCH_SIZE_PX = 256
+
+
+def _colour_difference(colours: np.ndarray, X: np.ndarray, rgb: np.ndarray, K: np.ndarray) -> float:
+    """The median difference (mean over channels, 0-255) between the model's demo colours ``colours`` and the
+    rollout's where the pose puts the model (``X``, camera frame); inf where none of it falls in the image."""
+    uv = project_points(X, K)
+    h, w = rgb.shape[:2]
+    inside = np.isfinite(uv).all(axis=1)
+    inside[inside] = (uv[inside, 0] >= 0) & (uv[inside, 0] <= w - 1) & (uv[inside, 1] >= 0) & (uv[inside, 1] <= h - 1)
+    if not inside.any():
+        return float('inf')
+    u, v = np.rint(uv[inside]).astype(int).T
+    return float(np.median(np.abs(rgb[v, u].astype(np.float32) - colours[inside]).mean(axis=1)))
+
+
+def _template_step(demo_rgb: np.ndarray, region: np.ndarray, rgb: np.ndarray) -> np.ndarray | None:
+    """``(2,)`` pixels from the region's place in the demo frame to where its colours fit best in ``rgb``."""
+    ys, xs = np.nonzero(region)
+    y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+    f = min(1.0, SEARCH_SIZE_PX / max(rgb.shape[:2]))
+    tpl, mask = demo_rgb[y0:y1, x0:x1], region[y0:y1, x0:x1].astype(np.uint8) * 255
+    image = rgb
+    if f < 1.0:
+        tpl = cv2.resize(tpl, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
+        mask = cv2.resize(mask, (tpl.shape[1], tpl.shape[0]), interpolation=cv2.INTER_NEAREST)
+        image = cv2.resize(rgb, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
+    th, tw = tpl.shape[:2]
+    if th >= image.shape[0] or tw >= image.shape[1] or (mask > 0).sum() < 4:
+        return None
+    score = cv2.matchTemplate(image, tpl, cv2.TM_SQDIFF, mask=cv2.merge([mask] * 3))
+    _, _, (u, v), _ = cv2.minMaxLoc(np.nan_to_num(score, nan=np.inf, posinf=np.inf))
+    return np.array([u / f - x0, v / f - y0], np.float32)
+
+
+def place_objects(demo_rgb: np.ndarray, demo_depth: np.ndarray, demo_K: np.ndarray, demo_points: np.ndarray,
+                  groups: np.ndarray, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, matched: np.ndarray, *,
+                  radius_px: int, depth_range: tuple[float, float],
+                  demo_hide: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Each demo object (``groups >= 0``) placed in the rollout's first frame (module docstring).
+
+    Args:
+        demo_rgb, demo_depth, demo_K: the demo's first frame (metres, NaN or 0 unknown) and its intrinsics.
+        demo_points: ``(n, 2)`` the demo's points in that frame; ``groups`` ``(n,) int`` the object of each.
+        rgb, depth, K: the rollout's first frame.
+        matched: ``(n, 2)`` where the matcher put the points there.
+        radius_px: the model is the demo's surface within this of the object's points.
+        depth_range: valid depth (m).
+        demo_hide: ``(h, w) bool`` the demo's agent pixels, kept out of model and template.
+
+    Returns:
+        ``(n, 2)`` points (the placed objects' moved, the others as matched) and ``(n,) bool`` which moved.
+    """
+    lo, hi = depth_range
+    out, placed = np.array(matched, np.float32), np.zeros(len(matched), bool)
+    demo_K, K = np.asarray(demo_K, np.float64), np.asarray(K, np.float64)
+    P = lift_points(demo_depth, demo_K, demo_points, min_depth=lo, max_depth=hi)
+    Q = lift_points(depth, K, matched, min_depth=lo, max_depth=hi)
+    h, w = depth.shape[:2]
+    for g in np.unique(groups[groups >= 0]):
+        idx = np.flatnonzero(groups == g)
+        region = region_near(demo_points[idx], demo_depth, radius_px, tolerance=3 * FINE_TOLERANCE_M, min_depth=lo,
+                             max_depth=hi)
+        if demo_hide is not None:
+            region &= ~demo_hide
+        rv, ru = np.nonzero(region)
+        if len(ru) > MAX_MODEL_POINTS:
+            pick = np.linspace(0, len(ru) - 1, MAX_MODEL_POINTS).astype(int)
+            ru, rv = ru[pick], rv[pick]
+        X0, N0 = surface_at(demo_depth, demo_K, ru, rv, min_depth=lo, max_depth=hi)
+        ok = np.isfinite(X0).all(axis=1) & np.isfinite(N0).all(axis=1)
+        X0, N0 = X0[ok], N0[ok]
+        if len(X0) < 10:
+            continue
+        starts = []
+        pairs = np.isfinite(P[idx]).all(axis=1) & np.isfinite(Q[idx]).all(axis=1)
+        if pairs.sum() >= 3:
+            starts.append((np.eye(3), np.median(Q[idx[pairs]] - P[idx[pairs]], axis=0)))
+            R, t, _ = ransac_rigid(P[idx[pairs]], Q[idx[pairs]], 2 * FINE_TOLERANCE_M)
+            starts.append((R, t))
+        step = _template_step(demo_rgb, region, rgb)
+        if step is not None:
+            Qt = lift_points(depth, K, demo_points[idx] + step, min_depth=lo, max_depth=hi)
+            found = np.isfinite(P[idx]).all(axis=1) & np.isfinite(Qt).all(axis=1)
+            if found.sum() >= 3:
+                starts.append((np.eye(3), np.median(Qt[found] - P[idx[found]], axis=0)))
+        fits = [fit_pose(X0, N0, depth, K, R, t, depth_range=depth_range)[:3] for R, t in starts]
+        colours = demo_rgb[rv[ok], ru[ok]].astype(np.float32)
+        fits = [(R, t, score) for R, t, score in fits if score >= MIN_SCORE_SHARE * len(X0)
+                and _colour_difference(colours, X0 @ R.T + t, rgb, K) <= MAX_COLOUR_DIFFERENCE]
+        if not fits:
+            continue
+        R, t, _ = max(fits, key=lambda f: f[2])
+        known = np.isfinite(P[idx]).all(axis=1)
+        uv = project_points(P[idx[known]] @ R.T + t, K)
+        inside = np.isfinite(uv).all(axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & \
+            (uv[:, 1] <= h - 1)
+        which = idx[known][inside]
+        out[which] = uv[inside]
+        placed[which] = True
+    return out, placed
