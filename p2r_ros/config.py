@@ -149,11 +149,10 @@ SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
               'and translation2d for 2-D points.', choices=ALIGNMENTS),
     ParamSpec('reward', 'goal_distance', 'Reward formula: the paper\'s goal distance (eq. 1) or an '
               'ablation variant.', choices=REWARDS),
-    ParamSpec('point_dims', '2d', 'Point dimension of the reward: 2d scores in pixels, and reads the rollout\'s '
-              'depth only to find the demo\'s objects at the start (object_placement) (measured best on the '
-              'benchmark, tiers A and D: docs/benchmark_findings.md); auto uses 3-D when both demo and rollout '
-              'have depth and intrinsics, else 2-D; 3d refuses frames without them. A demo\'s depth, where it '
-              'has it, still chooses its points (point_selection).',
+    ParamSpec('point_dims', '2d', 'Point dimension of the reward: 2d scores in pixels and never reads the '
+              'rollout\'s depth (measured best on the benchmark, tiers A and D: docs/benchmark_findings.md); auto '
+              'uses 3-D when both demo and rollout have depth and intrinsics, else 2-D; 3d refuses frames '
+              'without them. A demo\'s depth, where it has it, still chooses its points (point_selection).',
               choices=POINT_DIMS),
     ParamSpec('use_agent_mask', True, 'Use the demo\'s agent masks where it has them: drop demo points on the '
               'agent in the first frame, and take the agent covering a demo point for occlusion (the '
@@ -174,10 +173,11 @@ SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
               '(rigid in 3-D, affine in the image for 2-D points; fitted each frame to the points tracked well), '
               'and track lost points on from there. Needs a demo whose points know their objects '
               '(point_selection rigid).'),
-    ParamSpec('object_placement', True, 'At an episode\'s start, where demo and rollout have depth (one camera): '
+    ParamSpec('object_placement', False, 'At an episode\'s start, where demo and rollout have depth (one camera): '
               'each demo object is found in the rollout\'s first frame by its colours and fitted to the depth '
               '(ICP), and its matched points are put where that pose puts them. Needs a demo whose points know '
-              'their objects (point_selection rigid); measured on tiers A, D and K: docs/benchmark_findings.md.'),
+              'their objects (point_selection rigid). The live node then pairs depth with colour, in 2-D too. '
+              'Measured on tiers A, D and K: docs/benchmark_findings.md.'),
     ParamSpec('object_placement_radius', 3.0, 'object_placement: the object\'s model and template are its '
               'demo surface within this many seed-grid steps of its points.', low=0.25, high=16.0),
     ParamSpec('rigid_filter_threshold_m', 0.02, 'A tracked point farther than this from its object\'s fitted '

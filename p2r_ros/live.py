@@ -667,6 +667,8 @@ class LivePipeline:
             if gen != self._generation:
                 return
             self._scorer, self._demo_status, self._demo_error = scorer, 'ready', ''
+            if self._pairer_needs() != (self._pairer.needs, self._pairer.need_info):
+                self._pairer = self._make_pairer()  # this demo's objects are found again in the depth
         self.sink.log('info', f'demo {path} ready: {demo.num_points} points, {demo.length} frames, '
                               f'{demo.metadata.get("dims", 2)}-D{", camera pose known" if demo.camera_pose is not None else ""}, '
                               f'in {time.monotonic() - t0:.2f} s')
@@ -676,8 +678,10 @@ class LivePipeline:
     # -- pairing ---------------------------------------------------------------------------------
     def _pairer_needs(self) -> tuple[tuple[str, ...], bool]:
         cfg, ncfg = self._scorer_cfg, self._node_cfg
-        # 3-D points need depth, and so does the object tracker (in 2-D too: it fits each object to the depth).
-        depth = ncfg.use_depth and (cfg.point_dims != '2d' or cfg.object_tracker == 'icp')
+        # 3-D points need depth, and so does the object tracker (in 2-D too: it fits each object to the depth), and
+        # so does a demo whose objects the start finds again in the depth (object_placement), as offline.
+        places = self._scorer is not None and self._scorer.places_objects
+        depth = ncfg.use_depth and (cfg.point_dims != '2d' or cfg.object_tracker == 'icp' or places)
         mask = cfg.tracker == 'lk' and cfg.agent_occlusion  # the one user of a rollout mask
         # A camera of known pose needs its K to see the demo from there, in 2-D too: frames wait for camera_info.
         info = depth or (self._camera_pose is not None and cfg.view_warp != 'off')

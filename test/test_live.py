@@ -119,6 +119,27 @@ def test_the_object_tracker_reads_depth_in_2d_and_its_rewards_are_offlines(demo_
         rig.close()
 
 
+def test_object_placement_pairs_depth_in_2d_once_the_demo_knows_its_objects_and_its_rewards_are_offlines(demo_npz,
+                                                                                                         rollout):
+    """With ``object_placement`` a 2-D episode pairs depth and camera_info as soon as a demo whose points know their
+    objects is loaded (the start finds them again in the depth), so live scores what offline scores."""
+    rig = Rig(demo_npz, point_dims='2d', object_placement=True)
+    try:
+        assert rig.p._scorer.places_objects
+        assert rig.p._pairer.needs == ('depth',) and rig.p._pairer.need_info
+        rig.send(rollout[0])
+        assert rig.p.start_episode().success
+        for f in rollout[1:]:
+            rig.send(f)
+            rig.p.process_queued()
+        assert rig.p.end_episode().success
+        offline = EpisodeScorer(load_demo_npz(rig.p.values['demo_path']),
+                                scorer_config(point_dims='2d', object_placement=True)).score(rollout)
+        assert [s.reward for s in rig.sink.rewards] == list(offline.rewards)
+    finally:
+        rig.close()
+
+
 def test_a_full_queue_drops_the_oldest_and_the_end_says_so(rig, rollout):
     rig.send(rollout[0])
     assert rig.p.start_episode().success

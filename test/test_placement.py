@@ -90,3 +90,18 @@ def test_the_scorer_starts_on_the_object_with_object_placement(placement):
     else:
         assert np.median(err) > 5.0, np.median(err)  # what it fixes
     scorer.end()
+
+
+def test_a_rollout_without_valid_depth_or_smaller_than_the_template_keeps_its_matches():
+    demo, rollout = scene((0, 0)), scene((21, 9))
+    pts = box_points()
+    matched = pts + np.float32([1, 1])
+    groups = np.zeros(len(pts), int)
+    holes = np.full_like(rollout.depth, np.nan)
+    out, placed = place_objects(demo.rgb, demo.depth, K, pts, groups, rollout.rgb, holes, K, matched, radius_px=12,
+                                depth_range=(0.1, 4.0))
+    assert not placed.any() and np.array_equal(out, matched)
+    tiny = Frame(rollout.rgb[:16, :16].copy(), rollout.depth[:16, :16].copy(), K.copy())
+    out, placed = place_objects(demo.rgb, demo.depth, K, pts, groups, tiny.rgb, tiny.depth, K, matched, radius_px=12,
+                                depth_range=(0.1, 4.0))
+    assert not placed.any() and np.array_equal(out, matched)

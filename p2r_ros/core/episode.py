@@ -79,10 +79,10 @@ class EpisodeScorer:
     def warm_up(self, *, cross_view: bool = True) -> None:
         """Do ahead of the first episode what its start would otherwise wait for: build ``cross_view_matcher`` (with
         ``cross_view``; :attr:`cross_view_note` says when it cannot be), and let the matchers prepare the demo's first
-        frame (its features, when they keep any). With ``object_tracker: icp``, switch the process to the compiled
-        kernels (:func:`p2r_ros.core.kernels.use_compiled`): numpy's fit costs about 60 ms a frame at 640x480, the
-        compiled one about 10 (docs/performance.md)."""
-        if tracks_objects(self.config, self.demo.groups):
+        frame (its features, when they keep any). With ``object_tracker: icp``, or ``object_placement`` and a demo
+        that knows its objects, switch the process to the compiled kernels (:func:`p2r_ros.core.kernels.use_compiled`):
+        numpy's fit costs about 60 ms a frame at 640x480, the compiled one about 10 (docs/performance.md)."""
+        if tracks_objects(self.config, self.demo.groups) or self.places_objects:
             kernels.use_compiled()
         cross = self.cross_view_matcher()[0] if cross_view else self.matcher
         for matcher in (self.matcher,) if cross is self.matcher else (self.matcher, cross):
@@ -309,12 +309,19 @@ class EpisodeScorer:
         reward = self._score(x0, frame.stamp_ns)
         return StartResult(reward, matched, self._confidence, alignment, dims, warnings, matcher_name)
 
+    @property
+    def places_objects(self) -> bool:
+        """Whether an episode start finds the demo's objects again in the rollout's depth (``object_placement``,
+        a demo whose points know their objects, with its first frame's depth): a live rollout then needs depth."""
+        demo = self.demo
+        return bool(self.config.object_placement and demo.groups is not None and demo.first_depth is not None
+                    and demo.K is not None)
+
     def _place_objects(self, demo: DemoTracks, frame: Frame, matched: np.ndarray) -> None:
         """``object_placement``: each demo object's matched points moved, in place in ``matched``, to where the
         object is found in the rollout's first frame (:func:`p2r_ros.core.placement.place_objects`). Only with
         the demo's own camera, and depth on both sides."""
-        if (not self.config.object_placement or demo is not self.demo or demo.groups is None or not frame.has_3d
-                or demo.first_depth is None or demo.K is None or self.other_camera(frame)):
+        if not self.places_objects or demo is not self.demo or not frame.has_3d or self.other_camera(frame):
             return
         radius = int(np.ceil(self.config.object_placement_radius * frame.size[1] / self.config.grid_size))
         placed, _ = place_objects(demo.first_rgb, demo.first_depth, demo.K, demo.tracks_2d[0], demo.groups,
