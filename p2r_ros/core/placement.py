@@ -1,15 +1,16 @@
 """Where each demo object lies in a rollout's first frame: found by its appearance, fitted to the depth.
 
-A matcher carries each demo point by the features around it. On a textureless object (a window's sash, a
-drawer's front) the features around it lie on the table and the walls, which do not move with the object
-from one scene to the next, so all of its points are carried by the background's motion: on tier A's window
-they landed 5-20 px off in half the rollouts (docs/benchmark_findings.md). The demo's selection knows which
+A matcher carries each demo point by the features around it. On a plain object (a window's sash at 128 px)
+the features around it lie on the table and the walls, which do not move with the object from one scene to
+the next, so all of its points are carried by the background's motion: on tier A's window they landed more
+than 2 px off in 14 of 20 rollouts, up to 14 px (docs/benchmark_findings.md). The demo's selection knows which
 points lie on one rigid object, and an RGB-D demo sees that object's surface. So, per object:
 
 1. its surface near its points in the demo's first frame is a model (points, normals) and a template (the
    colours of those pixels);
 2. the template is searched for over the whole rollout frame (masked squared difference), which finds the
-   object wherever it was put, whatever the features around it;
+   object wherever it was moved to, whatever the features around it (a translation in the image; the fit to the
+   depth then takes up a small turn);
 3. the model is fitted to the rollout's depth by point-to-plane ICP (:func:`p2r_ros.core.objtrack.fit_pose`)
    from three starts: where the template was found, where the matches put it (their median step), and the
    matches' robust rigid fit; the fit that explains most of the model wins, among those that explain at least
