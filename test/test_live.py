@@ -93,51 +93,44 @@ def test_rewards_equal_the_offline_scorer(rig, rollout):
     assert rig.sink.returns == [offline.episode_return]
 
 
+def _live_in_2d_pairs_depth_and_scores_as_offline(demo_npz, rollout, **values):
+    """A 2-D episode with ``values`` pairs depth and camera_info, and its rewards are the offline scorer's (returned)."""
+    rig = Rig(demo_npz, point_dims='2d', **values)
+    try:
+        assert rig.p._pairer.needs == ('depth',) and rig.p._pairer.need_info
+        rig.send(rollout[0])
+        assert rig.p.start_episode().success
+        for f in rollout[1:]:
+            rig.send(f)
+            rig.p.process_queued()
+        assert rig.p.end_episode().success
+        scorer = EpisodeScorer(load_demo_npz(rig.p.values['demo_path']), scorer_config(point_dims='2d', **values))
+        assert scorer.demo.groups is not None
+        offline = scorer.score(rollout)
+        assert [s.reward for s in rig.sink.rewards] == list(offline.rewards)
+        return offline
+    finally:
+        rig.close()
+
+
 def test_the_object_tracker_reads_depth_in_2d_and_its_rewards_are_offlines(demo_npz, rollout):
     """With ``object_tracker: icp`` a 2-D episode still pairs depth and camera_info (the fit needs them), and the
     node's rewards are the offline scorer's; with the 2-D defaults nothing is paired with colour."""
     plain = Rig(demo_npz, point_dims='2d')
     assert plain.p._pairer.needs == () and not plain.p._pairer.need_info
     plain.close()
-    rig = Rig(demo_npz, point_dims='2d', object_tracker='icp')
-    try:
-        assert rig.p._pairer.needs == ('depth',) and rig.p._pairer.need_info
-        rig.send(rollout[0])
-        assert rig.p.start_episode().success
-        for f in rollout[1:]:
-            rig.send(f)
-            rig.p.process_queued()
-        assert rig.p.end_episode().success
-        cfg = scorer_config(point_dims='2d', object_tracker='icp')
-        scorer = EpisodeScorer(load_demo_npz(rig.p.values['demo_path']), cfg)
-        assert scorer.demo.groups is not None
-        offline = scorer.score(rollout)
-        assert [s.reward for s in rig.sink.rewards] == list(offline.rewards)
-        plain_offline = EpisodeScorer(scorer.demo, scorer_config(point_dims='2d')).score(rollout)
-        assert list(offline.rewards) != list(plain_offline.rewards)  # the objects' points moved otherwise
-    finally:
-        rig.close()
+    offline = _live_in_2d_pairs_depth_and_scores_as_offline(demo_npz, rollout, object_tracker='icp')
+    plain_offline = EpisodeScorer(load_demo_npz(str(demo_npz)), scorer_config(point_dims='2d')).score(rollout)
+    assert list(offline.rewards) != list(plain_offline.rewards)  # the objects' points moved otherwise
 
 
 def test_object_placement_pairs_depth_in_2d_once_the_demo_knows_its_objects_and_its_rewards_are_offlines(demo_npz,
                                                                                                          rollout):
-    """With ``object_placement`` a 2-D episode pairs depth and camera_info as soon as a demo whose points know their
+    """With ``object_placement`` a 2-D episode pairs depth and camera_info once a demo whose points know their
     objects is loaded (the start finds them again in the depth), so live scores what offline scores."""
-    rig = Rig(demo_npz, point_dims='2d', object_placement=True)
-    try:
-        assert rig.p._scorer.places_objects
-        assert rig.p._pairer.needs == ('depth',) and rig.p._pairer.need_info
-        rig.send(rollout[0])
-        assert rig.p.start_episode().success
-        for f in rollout[1:]:
-            rig.send(f)
-            rig.p.process_queued()
-        assert rig.p.end_episode().success
-        offline = EpisodeScorer(load_demo_npz(rig.p.values['demo_path']),
-                                scorer_config(point_dims='2d', object_placement=True)).score(rollout)
-        assert [s.reward for s in rig.sink.rewards] == list(offline.rewards)
-    finally:
-        rig.close()
+    offline = _live_in_2d_pairs_depth_and_scores_as_offline(demo_npz, rollout, object_placement=True)
+    plain_offline = EpisodeScorer(load_demo_npz(str(demo_npz)), scorer_config(point_dims='2d')).score(rollout)
+    assert list(offline.rewards) != list(plain_offline.rewards)  # the objects' points started elsewhere
 
 
 def test_a_full_queue_drops_the_oldest_and_the_end_says_so(rig, rollout):
