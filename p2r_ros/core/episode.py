@@ -324,11 +324,11 @@ class EpisodeScorer:
         if not self.places_objects or demo is not self.demo or not frame.has_3d or self.other_camera(frame):
             return
         radius = int(np.ceil(self.config.object_placement_radius * frame.size[1] / self.config.grid_size))
-        placed, _ = place_objects(demo.first_rgb, demo.first_depth, demo.K, demo.tracks_2d[0], demo.groups,
+        points, _ = place_objects(demo.first_rgb, demo.first_depth, demo.K, demo.tracks_2d[0], demo.groups,
                                   frame.rgb, frame.depth, frame.K, matched, radius_px=radius,
                                   depth_range=(self.config.min_depth_m, self.config.max_depth_m),
                                   demo_hide=demo.first_agent_mask)
-        matched[:] = placed
+        matched[:] = points
 
     def _size_check(self, demo: DemoTracks, frame: Frame, dims: int) -> tuple[str, ...]:
         """The warning for a rollout of another image size than the demo's: it is scored all the same."""

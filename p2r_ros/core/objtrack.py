@@ -116,6 +116,22 @@ def region_near(points: np.ndarray, depth: np.ndarray, radius: int, *, tolerance
     return out
 
 
+def surface_model(region: np.ndarray, depth: np.ndarray, K: np.ndarray, *, depth_range: tuple[float, float],
+                  hide: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """A model of the surface seen in ``region`` (``(H, W) bool``): at most :data:`MAX_MODEL_POINTS` of its pixels, a
+    regular subsample, where depth and normals are valid (and not ``hide``): ``(m, 3)`` camera-frame points and
+    normals, ``(m, 2) int`` their pixels, and the subsample's pixel spacing."""
+    lo, hi = depth_range
+    rv, ru = np.nonzero(region)
+    spacing = max(1, int(np.ceil(np.sqrt(len(ru) / MAX_MODEL_POINTS))))
+    if len(ru) > MAX_MODEL_POINTS:
+        pick = np.linspace(0, len(ru) - 1, MAX_MODEL_POINTS).astype(int)
+        ru, rv = ru[pick], rv[pick]
+    X0, N0 = surface_at(depth, K, ru, rv, min_depth=lo, max_depth=hi, hide=hide)
+    ok = np.isfinite(X0).all(axis=1) & np.isfinite(N0).all(axis=1)
+    return X0[ok], N0[ok], np.stack([ru[ok], rv[ok]], axis=1), spacing
+
+
 def hull_around(points: np.ndarray, shape: tuple[int, int], margin: int) -> np.ndarray:
     """``(H, W) bool``: the pixels within ``margin`` of the convex hull of ``(n, 2)`` pixel points."""
     import cv2
@@ -136,7 +152,7 @@ def _dilate_disk(mask: np.ndarray, radius: int) -> np.ndarray:
     return cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))) > 0
 
 
-def _in_image(uv: np.ndarray, h: int, w: int) -> np.ndarray:
+def in_image(uv: np.ndarray, h: int, w: int) -> np.ndarray:
     """``(n,) bool``: the ``(n, 2)`` pixels that are finite and within an ``h`` x ``w`` image."""
     with np.errstate(invalid='ignore'):
         return np.isfinite(uv).all(axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) \
@@ -248,16 +264,10 @@ class ObjectTracker:
                                  min_depth=lo, max_depth=hi)
             if self.hull_margin is not None:
                 region &= hull_around(pts, region.shape, self.hull_margin + extra)
-            rv, ru = np.nonzero(region)
-            spacing = max(1, int(np.ceil(np.sqrt(len(ru) / MAX_MODEL_POINTS))))
-            if len(ru) > MAX_MODEL_POINTS:
-                pick = np.linspace(0, len(ru) - 1, MAX_MODEL_POINTS).astype(int)
-                ru, rv = ru[pick], rv[pick]
-            X0, N0 = surface_at(frame.depth, self._K, ru, rv, min_depth=lo, max_depth=hi, hide=hide)
-            ok = np.isfinite(X0).all(axis=1) & np.isfinite(N0).all(axis=1)
-            if ok.sum() >= MIN_MODEL_POINTS or not self.widen:
+            X0, N0, _, spacing = surface_model(region, frame.depth, self._K, depth_range=self.depth_range, hide=hide)
+            if len(X0) >= MIN_MODEL_POINTS or not self.widen:
                 break
-        return X0[ok], N0[ok], spacing
+        return X0, N0, spacing
 
     def correct(self, which: np.ndarray, points: np.ndarray) -> None:
         """Move points ``which`` to ``points`` for the inner tracker (an object's points follow its pose; the
@@ -301,7 +311,7 @@ class ObjectTracker:
         """Visible: in the image, facing the camera, not on the agent (``hide``), nothing seen nearer, and the
         surface seen there (:meth:`_absent`)."""
         h, w = frame.size
-        inside = _in_image(uv, h, w)
+        inside = in_image(uv, h, w)
         at = np.nan_to_num(uv)
         z = sample_image(frame.depth, at).astype(np.float64)
         with np.errstate(invalid='ignore'):
@@ -409,7 +419,7 @@ class ObjectTracker:
         # New candidates: next to the model's points that the camera sees where the fit put them.
         X = obj.X0 @ obj.R.T + obj.t
         uv = project_points(X, K)
-        inside = _in_image(uv, h, w)
+        inside = in_image(uv, h, w)
         ui, vi = np.rint(uv[inside]).astype(int).T
         z = frame.depth[vi, ui].astype(np.float64)
         with np.errstate(invalid='ignore'):

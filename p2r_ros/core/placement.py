@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 
 from p2r_ros.core.geometry import lift_points, project_points
-from p2r_ros.core.objtrack import FINE_TOLERANCE_M, MAX_MODEL_POINTS, fit_pose, region_near, surface_at
+from p2r_ros.core.objtrack import FINE_TOLERANCE_M, fit_pose, in_image, region_near, surface_model
 from p2r_ros.core.rigid import ransac_rigid
 
 #: The chosen fit must pair at least this share of the model with the rollout's surface (less what it sees
@@ -46,9 +46,7 @@ def _colour_difference(colours: np.ndarray, X: np.ndarray, rgb: np.ndarray, K: n
     """The median difference (mean over channels, 0-255) between the model's demo colours ``colours`` and the
     rollout's where the pose puts the model (``X``, camera frame); inf where none of it falls in the image."""
     uv = project_points(X, K)
-    h, w = rgb.shape[:2]
-    inside = np.isfinite(uv).all(axis=1)
-    inside[inside] = (uv[inside, 0] >= 0) & (uv[inside, 0] <= w - 1) & (uv[inside, 1] >= 0) & (uv[inside, 1] <= h - 1)
+    inside = in_image(uv, *rgb.shape[:2])
     if not inside.any():
         return float('inf')
     u, v = np.rint(uv[inside]).astype(int).T
@@ -104,17 +102,12 @@ def place_objects(demo_rgb: np.ndarray, demo_depth: np.ndarray, demo_K: np.ndarr
                              max_depth=hi)
         if demo_hide is not None:
             region &= ~demo_hide
-        rv, ru = np.nonzero(region)
-        if len(ru) > MAX_MODEL_POINTS:
-            pick = np.linspace(0, len(ru) - 1, MAX_MODEL_POINTS).astype(int)
-            ru, rv = ru[pick], rv[pick]
-        X0, N0 = surface_at(demo_depth, demo_K, ru, rv, min_depth=lo, max_depth=hi)
-        ok = np.isfinite(X0).all(axis=1) & np.isfinite(N0).all(axis=1)
-        X0, N0 = X0[ok], N0[ok]
+        X0, N0, pixels, _ = surface_model(region, demo_depth, demo_K, depth_range=depth_range)
         if len(X0) < 10:
             continue
         starts = []
-        pairs = np.isfinite(P[idx]).all(axis=1) & np.isfinite(Q[idx]).all(axis=1)
+        known = np.isfinite(P[idx]).all(axis=1)
+        pairs = known & np.isfinite(Q[idx]).all(axis=1)
         if pairs.sum() >= 3:
             starts.append((np.eye(3), np.median(Q[idx[pairs]] - P[idx[pairs]], axis=0)))
             R, t, _ = ransac_rigid(P[idx[pairs]], Q[idx[pairs]], 2 * FINE_TOLERANCE_M)
@@ -122,20 +115,18 @@ def place_objects(demo_rgb: np.ndarray, demo_depth: np.ndarray, demo_K: np.ndarr
         step = _template_step(demo_rgb, region, rgb)
         if step is not None:
             Qt = lift_points(depth, K, demo_points[idx] + step, min_depth=lo, max_depth=hi)
-            found = np.isfinite(P[idx]).all(axis=1) & np.isfinite(Qt).all(axis=1)
+            found = known & np.isfinite(Qt).all(axis=1)
             if found.sum() >= 3:
                 starts.append((np.eye(3), np.median(Qt[found] - P[idx[found]], axis=0)))
         fits = [fit_pose(X0, N0, depth, K, R, t, depth_range=depth_range)[:3] for R, t in starts]
-        colours = demo_rgb[rv[ok], ru[ok]].astype(np.float32)
+        colours = demo_rgb[pixels[:, 1], pixels[:, 0]].astype(np.float32)
         fits = [(R, t, score) for R, t, score in fits if score >= MIN_SCORE_SHARE * len(X0)
                 and _colour_difference(colours, X0 @ R.T + t, rgb, K) <= MAX_COLOUR_DIFFERENCE]
         if not fits:
             continue
         R, t, _ = max(fits, key=lambda f: f[2])
-        known = np.isfinite(P[idx]).all(axis=1)
         uv = project_points(P[idx[known]] @ R.T + t, K)
-        inside = np.isfinite(uv).all(axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & \
-            (uv[:, 1] <= h - 1)
+        inside = in_image(uv, h, w)
         which = idx[known][inside]
         out[which] = uv[inside]
         placed[which] = True
