@@ -21,7 +21,7 @@ from p2r_ros.core import kernels
 from p2r_ros.core.align import Alignment, fit_alignment, resolve_alignment
 from p2r_ros.core.geometry import lift_points, project_points, valid_depth_fraction
 from p2r_ros.core.objtrack import object_tracker, tracks_objects
-from p2r_ros.core.placement import place_objects
+from p2r_ros.core.placement import DemoPlacement
 from p2r_ros.core.rigid import RigidFilter
 from p2r_ros.core.match import MatchResult, PointMatcher, make_matcher
 from p2r_ros.core.reward import RunningSum, make_reward
@@ -73,6 +73,7 @@ class EpisodeScorer:
         self._cross_error = ''
         self._tracker_given = tracker
         self._views: OrderedDict[tuple, DemoTracks] = OrderedDict()  # the demo seen from other cameras
+        self._placement: DemoPlacement | None = None  # object_placement's demo side, built once
         self._active = False
         self._reset()
 
@@ -84,6 +85,8 @@ class EpisodeScorer:
         numpy's fit costs about 60 ms a frame at 640x480, the compiled one about 10 (docs/performance.md)."""
         if tracks_objects(self.config, self.demo.groups) or self.places_objects:
             kernels.use_compiled()
+        if self.places_objects:
+            self._demo_placement()
         cross = self.cross_view_matcher()[0] if cross_view else self.matcher
         for matcher in (self.matcher,) if cross is self.matcher else (self.matcher, cross):
             prepare = getattr(matcher, 'prepare_demo', None)
@@ -323,12 +326,19 @@ class EpisodeScorer:
         the demo's own camera, and depth on both sides."""
         if not self.places_objects or demo is not self.demo or not frame.has_3d or self.other_camera(frame):
             return
-        radius = int(np.ceil(self.config.object_placement_radius * frame.size[1] / self.config.grid_size))
-        points, _ = place_objects(demo.first_rgb, demo.first_depth, demo.K, demo.tracks_2d[0], demo.groups,
-                                  frame.rgb, frame.depth, frame.K, matched, radius_px=radius,
-                                  depth_range=(self.config.min_depth_m, self.config.max_depth_m),
-                                  demo_hide=demo.first_agent_mask)
-        matched[:] = points
+        matched[:] = self._demo_placement().place(frame.rgb, frame.depth, frame.K, matched)[0]
+
+    def _demo_placement(self) -> DemoPlacement:
+        """The demo's side of ``object_placement`` (its objects' models and templates), built once per demo (by
+        :meth:`warm_up`, or the first episode start); its radius is in the demo's seed-grid steps."""
+        if self._placement is None:
+            demo = self.demo
+            radius = int(np.ceil(self.config.object_placement_radius * demo.first_rgb.shape[1] / self.config.grid_size))
+            self._placement = DemoPlacement(demo.first_rgb, demo.first_depth, demo.K, demo.tracks_2d[0], demo.groups,
+                                            radius_px=radius,
+                                            depth_range=(self.config.min_depth_m, self.config.max_depth_m),
+                                            demo_hide=demo.first_agent_mask)
+        return self._placement
 
     def _size_check(self, demo: DemoTracks, frame: Frame, dims: int) -> tuple[str, ...]:
         """The warning for a rollout of another image size than the demo's: it is scored all the same."""

@@ -53,30 +53,116 @@ def _colour_difference(colours: np.ndarray, X: np.ndarray, rgb: np.ndarray, K: n
     return float(np.median(np.abs(rgb[v, u].astype(np.float32) - colours[inside]).mean(axis=1)))
 
 
-def _template_step(demo_rgb: np.ndarray, region: np.ndarray, rgb: np.ndarray) -> np.ndarray | None:
-    """``(2,)`` pixels from the region's place in the demo frame to where its colours fit best in ``rgb``."""
-    ys, xs = np.nonzero(region)
-    y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
-    f = min(1.0, SEARCH_SIZE_PX / max(rgb.shape[:2]))
-    tpl, mask = demo_rgb[y0:y1, x0:x1], region[y0:y1, x0:x1].astype(np.uint8) * 255
-    image = rgb
-    if f < 1.0:
-        tpl = cv2.resize(tpl, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
-        mask = cv2.resize(mask, (tpl.shape[1], tpl.shape[0]), interpolation=cv2.INTER_NEAREST)
-        image = cv2.resize(rgb, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
-    th, tw = tpl.shape[:2]
-    if th >= image.shape[0] or tw >= image.shape[1] or (mask > 0).sum() < 4:
-        return None
-    score = cv2.matchTemplate(image, tpl, cv2.TM_SQDIFF, mask=cv2.merge([mask] * 3))
-    _, _, (u, v), _ = cv2.minMaxLoc(np.nan_to_num(score, nan=np.inf, posinf=np.inf))
-    return np.array([u / f - x0, v / f - y0], np.float32)
+class _Template:
+    """An object's colours in the demo's first frame, to be searched for in a rollout frame (masked squared
+    difference), at the scale that frame's search runs at (each scale built once)."""
+
+    def __init__(self, demo_rgb: np.ndarray, region: np.ndarray) -> None:
+        ys, xs = np.nonzero(region)
+        self.y0, y1, self.x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+        self._full = (demo_rgb[self.y0:y1, self.x0:x1], region[self.y0:y1, self.x0:x1].astype(np.uint8) * 255)
+        self._scaled: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+
+    def _at(self, f: float) -> tuple[np.ndarray, np.ndarray]:
+        if f not in self._scaled:
+            tpl, mask = self._full
+            if f < 1.0:
+                tpl = cv2.resize(tpl, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
+                mask = cv2.resize(mask, (tpl.shape[1], tpl.shape[0]), interpolation=cv2.INTER_NEAREST)
+            self._scaled[f] = (tpl, cv2.merge([mask] * 3))
+        return self._scaled[f]
+
+    def step(self, rgb: np.ndarray) -> np.ndarray | None:
+        """``(2,)`` pixels from the object's place in the demo frame to where its colours fit best in ``rgb``."""
+        f = min(1.0, SEARCH_SIZE_PX / max(rgb.shape[:2]))
+        tpl, mask = self._at(f)
+        image = cv2.resize(rgb, None, fx=f, fy=f, interpolation=cv2.INTER_AREA) if f < 1.0 else rgb
+        th, tw = tpl.shape[:2]
+        if th >= image.shape[0] or tw >= image.shape[1] or (mask[..., 0] > 0).sum() < 4:
+            return None
+        score = cv2.matchTemplate(image, tpl, cv2.TM_SQDIFF, mask=mask)
+        _, _, (u, v), _ = cv2.minMaxLoc(np.nan_to_num(score, nan=np.inf, posinf=np.inf))
+        return np.array([u / f - self.x0, v / f - self.y0], np.float32)
+
+
+class _Object:
+    """One demo object's side of placement: its points (indices ``idx``, demo pixels ``uv``), their demo 3-D
+    positions ``P``, its surface model (``X0``, ``N0``, the demo's ``colours`` there) and its template."""
+
+    def __init__(self, idx: np.ndarray, uv: np.ndarray, P: np.ndarray, X0: np.ndarray, N0: np.ndarray,
+                 colours: np.ndarray, template: _Template) -> None:
+        self.idx, self.uv, self.P, self.X0, self.N0, self.colours = idx, uv, P, X0, N0, colours
+        self.template = template
+        self.known = np.isfinite(P).all(axis=1)
+
+
+class DemoPlacement:
+    """The demo's side of :func:`place_objects`, built once per demo (its objects' models and templates), and
+    :meth:`place`, which finds them again in each rollout's first frame."""
+
+    def __init__(self, demo_rgb: np.ndarray, demo_depth: np.ndarray, demo_K: np.ndarray, demo_points: np.ndarray,
+                 groups: np.ndarray, *, radius_px: int, depth_range: tuple[float, float],
+                 demo_hide: np.ndarray | None = None) -> None:
+        lo, hi = depth_range
+        self.depth_range = depth_range
+        demo_K = np.asarray(demo_K, np.float64)
+        P = lift_points(demo_depth, demo_K, demo_points, min_depth=lo, max_depth=hi)
+        self.objects: list[_Object] = []
+        for g in np.unique(groups[groups >= 0]):
+            idx = np.flatnonzero(groups == g)
+            region = region_near(demo_points[idx], demo_depth, radius_px, tolerance=3 * FINE_TOLERANCE_M,
+                                 min_depth=lo, max_depth=hi)
+            if demo_hide is not None:
+                region &= ~demo_hide
+            X0, N0, pixels, _ = surface_model(region, demo_depth, demo_K, depth_range=depth_range)
+            if len(X0) < 10:
+                continue
+            colours = demo_rgb[pixels[:, 1], pixels[:, 0]].astype(np.float32)
+            self.objects.append(_Object(idx, demo_points[idx], P[idx], X0, N0, colours, _Template(demo_rgb, region)))
+
+    def place(self, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray,
+              matched: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(n, 2)`` the points (the placed objects' moved, the others as ``matched``, the matcher's) and
+        ``(n,) bool`` which moved, in the rollout's first frame ``rgb``, ``depth`` and ``K``."""
+        lo, hi = self.depth_range
+        out, placed = np.array(matched, np.float32), np.zeros(len(matched), bool)
+        K = np.asarray(K, np.float64)
+        Q = lift_points(depth, K, matched, min_depth=lo, max_depth=hi)
+        h, w = depth.shape[:2]
+        for obj in self.objects:
+            idx, known = obj.idx, obj.known
+            starts = []
+            pairs = known & np.isfinite(Q[idx]).all(axis=1)
+            if pairs.sum() >= 3:
+                starts.append((np.eye(3), np.median(Q[idx[pairs]] - obj.P[pairs], axis=0)))
+                R, t, _ = ransac_rigid(obj.P[pairs], Q[idx[pairs]], 2 * FINE_TOLERANCE_M)
+                starts.append((R, t))
+            step = obj.template.step(rgb)
+            if step is not None:
+                Qt = lift_points(depth, K, obj.uv + step, min_depth=lo, max_depth=hi)
+                found = known & np.isfinite(Qt).all(axis=1)
+                if found.sum() >= 3:
+                    starts.append((np.eye(3), np.median(Qt[found] - obj.P[found], axis=0)))
+            fits = [fit_pose(obj.X0, obj.N0, depth, K, R, t, depth_range=self.depth_range)[:3] for R, t in starts]
+            fits = [(R, t, score) for R, t, score in fits if score >= MIN_SCORE_SHARE * len(obj.X0)
+                    and _colour_difference(obj.colours, obj.X0 @ R.T + t, rgb, K) <= MAX_COLOUR_DIFFERENCE]
+            if not fits:
+                continue
+            R, t, _ = max(fits, key=lambda f: f[2])
+            uv = project_points(obj.P[known] @ R.T + t, K)
+            inside = in_image(uv, h, w)
+            which = idx[known][inside]
+            out[which] = uv[inside]
+            placed[which] = True
+        return out, placed
 
 
 def place_objects(demo_rgb: np.ndarray, demo_depth: np.ndarray, demo_K: np.ndarray, demo_points: np.ndarray,
                   groups: np.ndarray, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, matched: np.ndarray, *,
                   radius_px: int, depth_range: tuple[float, float],
                   demo_hide: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Each demo object (``groups >= 0``) placed in the rollout's first frame (module docstring).
+    """Each demo object (``groups >= 0``) placed in the rollout's first frame (module docstring); a
+    :class:`DemoPlacement` used once.
 
     Args:
         demo_rgb, demo_depth, demo_K: the demo's first frame (metres, NaN or 0 unknown) and its intrinsics.
@@ -90,44 +176,6 @@ def place_objects(demo_rgb: np.ndarray, demo_depth: np.ndarray, demo_K: np.ndarr
     Returns:
         ``(n, 2)`` points (the placed objects' moved, the others as matched) and ``(n,) bool`` which moved.
     """
-    lo, hi = depth_range
-    out, placed = np.array(matched, np.float32), np.zeros(len(matched), bool)
-    demo_K, K = np.asarray(demo_K, np.float64), np.asarray(K, np.float64)
-    P = lift_points(demo_depth, demo_K, demo_points, min_depth=lo, max_depth=hi)
-    Q = lift_points(depth, K, matched, min_depth=lo, max_depth=hi)
-    h, w = depth.shape[:2]
-    for g in np.unique(groups[groups >= 0]):
-        idx = np.flatnonzero(groups == g)
-        region = region_near(demo_points[idx], demo_depth, radius_px, tolerance=3 * FINE_TOLERANCE_M, min_depth=lo,
-                             max_depth=hi)
-        if demo_hide is not None:
-            region &= ~demo_hide
-        X0, N0, pixels, _ = surface_model(region, demo_depth, demo_K, depth_range=depth_range)
-        if len(X0) < 10:
-            continue
-        starts = []
-        known = np.isfinite(P[idx]).all(axis=1)
-        pairs = known & np.isfinite(Q[idx]).all(axis=1)
-        if pairs.sum() >= 3:
-            starts.append((np.eye(3), np.median(Q[idx[pairs]] - P[idx[pairs]], axis=0)))
-            R, t, _ = ransac_rigid(P[idx[pairs]], Q[idx[pairs]], 2 * FINE_TOLERANCE_M)
-            starts.append((R, t))
-        step = _template_step(demo_rgb, region, rgb)
-        if step is not None:
-            Qt = lift_points(depth, K, demo_points[idx] + step, min_depth=lo, max_depth=hi)
-            found = known & np.isfinite(Qt).all(axis=1)
-            if found.sum() >= 3:
-                starts.append((np.eye(3), np.median(Qt[found] - P[idx[found]], axis=0)))
-        fits = [fit_pose(X0, N0, depth, K, R, t, depth_range=depth_range)[:3] for R, t in starts]
-        colours = demo_rgb[pixels[:, 1], pixels[:, 0]].astype(np.float32)
-        fits = [(R, t, score) for R, t, score in fits if score >= MIN_SCORE_SHARE * len(X0)
-                and _colour_difference(colours, X0 @ R.T + t, rgb, K) <= MAX_COLOUR_DIFFERENCE]
-        if not fits:
-            continue
-        R, t, _ = max(fits, key=lambda f: f[2])
-        uv = project_points(P[idx[known]] @ R.T + t, K)
-        inside = in_image(uv, h, w)
-        which = idx[known][inside]
-        out[which] = uv[inside]
-        placed[which] = True
-    return out, placed
+    placement = DemoPlacement(demo_rgb, demo_depth, demo_K, demo_points, groups, radius_px=radius_px,
+                              depth_range=depth_range, demo_hide=demo_hide)
+    return placement.place(rgb, depth, K, matched)
