@@ -27,7 +27,7 @@
     departure_check: false
     max_demo_points: 48
     rigid_filter: true
-    object_placement: false
+    object_placement: true
     object_placement_radius: 3.0
     rigid_filter_threshold_m: 0.02
     rigid_filter_threshold_px: 3.0

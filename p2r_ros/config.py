@@ -173,7 +173,7 @@ SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
               '(rigid in 3-D, affine in the image for 2-D points; fitted each frame to the points tracked well), '
               'and track lost points on from there. Needs a demo whose points know their objects '
               '(point_selection rigid).'),
-    ParamSpec('object_placement', False, 'At an episode\'s start, where demo and rollout have depth (one camera): '
+    ParamSpec('object_placement', True, 'At an episode\'s start, where demo and rollout have depth (one camera): '
               'each demo object is found in the rollout\'s first frame by its colours and fitted to the depth '
               '(ICP), and its matched points are put where that pose puts them. Needs a demo whose points know '
               'their objects (point_selection rigid). The live node then pairs depth with colour, in 2-D too. '
@@ -276,8 +276,9 @@ NODE_PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec('depth_transport', 'raw', 'How depth arrives: raw (sensor_msgs/Image, 16UC1 mm or 32FC1 m, on '
               'depth/image_raw) or compressedDepth (compressed_depth_image_transport\'s PNG, 16UC1 or 32FC1, on '
               'depth/image_raw/compressedDepth).', choices=DEPTH_TRANSPORTS, applies=NOW),
-    ParamSpec('use_depth', True, 'Subscribe to depth/image_raw and pair it with colour (not with point_dims 2d, '
-              'which never reads depth, unless object_tracker is icp). agent_mask is subscribed only while '
+    ParamSpec('use_depth', True, 'Subscribe to depth/image_raw and pair it with colour and camera_info (with '
+              'point_dims 2d only where object_tracker is icp, or object_placement is on and the demo\'s points '
+              'know their objects; off scores 2-D points on colour alone). agent_mask is subscribed only while '
               'agent_occlusion is on with the lk tracker, the one user of a rollout mask.'),
     ParamSpec('sync_tolerance_s', DEFAULT_TOLERANCE_S, 'Largest stamp difference at which depth and mask pair with a '
               'colour image.', low=0.0, high=10.0, unit='s', applies=NOW),

@@ -422,7 +422,9 @@ class LivePipeline:
         """The pairer gave up a colour image (it is counted already): say why, naming the topics."""
         t, ncfg = self.topics, self._node_cfg
         why = {'unpaired_depth': (f'no depth on {t.depth} within sync_tolerance_s = {ncfg.sync_tolerance_s:g} s of '
-                                  f'their stamps', f'check that {t.depth} is published, or set point_dims 2d'),
+                                  f'their stamps', f'check that {t.depth} is published, or ' + (
+                                      'set use_depth: false to score 2-D points on colour alone'
+                                      if self._scorer_cfg.point_dims == '2d' else 'set point_dims 2d')),
                'unpaired_mask': (f'no agent mask on {t.agent_mask} within sync_tolerance_s = '
                                  f'{ncfg.sync_tolerance_s:g} s of their stamps',
                                  f'check that {t.agent_mask} is published, or set agent_occlusion false'),
@@ -708,6 +710,7 @@ class LivePipeline:
             why = f'images arrive on {t.color} but none was paired{with_what}'
             dropped = _summary(self.counters.dropped)
             why += f' (dropped so far: {dropped})' if dropped else ''
+            why += self._depth_in_2d_hint()
         elif self._ended_once:
             why = f'no frame on {t.color} since the last episode ended'
         else:
@@ -718,6 +721,18 @@ class LivePipeline:
         if self._problem is not None and self._problem.at_ns >= self._ended_ns:
             why += f'; last problem: {self._problem.aged(now)}'
         return why
+
+    def _depth_in_2d_hint(self) -> str:
+        """Why 2-D points wait for depth here, and how to score a colour camera alone ('' where 2-D does not pair
+        depth, or where no frame lacked it)."""
+        if self._scorer_cfg.point_dims != '2d' or 'depth' not in self._pairer.needs:
+            return ''
+        if not (self.counters.dropped['unpaired_depth'] or self.counters.dropped['no_camera_info']):
+            return ''
+        why = 'object_tracker is icp' if self._scorer_cfg.object_tracker == 'icp' else (
+            'object_placement is on and the demo knows its objects')
+        return (f'; 2-D points pair depth and camera_info here ({why}): publish {self.subscribed("depth")} and '
+                f'{self.topics.camera_info}, or set use_depth: false to score on colour alone')
 
     def _transport_hint(self) -> str:
         """Where a camera publishes a stream in a type or transport that the node does not read: what to set

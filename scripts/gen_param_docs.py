@@ -54,8 +54,10 @@ def main() -> None:
            'takes effect at the next episode", before the next episode starts: a change made while an episode runs',
            'waits for its end (the node logs it), and the changes made together are applied together, so one',
            '`ros2 param load` reloads the demo at most once. The demo in use stays until the new one is ready, and',
-           'stays in use if the new one fails to load (`/diagnostics` says so). `depth/image_raw` is subscribed while',
-           '`use_depth` is on and `point_dims` is not `2d`; `agent_mask` only while `agent_occlusion` is on with the',
+           'stays in use if the new one fails to load (`/diagnostics` says so). `depth/image_raw` is subscribed, and',
+           'paired with colour and camera_info, while `use_depth` is on and `point_dims` is not `2d`, or `object_tracker` is `icp`, or',
+           '`object_placement` is on (the default) and the demo\'s points know their objects; `use_depth: false`',
+           'scores 2-D points on colour alone. `agent_mask` is subscribed only while `agent_occlusion` is on with the',
            '`lk` tracker, the one user of a rollout mask.', '',
            '## Reward pipeline', '', head] + [_row(s) for s in SCORER_PARAMETERS] + [
            '', '## Node only', '', head] + [_row(s) for s in NODE_PARAMETERS] + [

@@ -255,20 +255,22 @@ def test_rotation_is_rodrigues():
         np.testing.assert_array_equal(a, b)
 
 
-def test_a_scorer_with_the_object_tracker_compiles_the_kernels_when_it_warms_up():
+def test_a_scorer_that_fits_objects_compiles_the_kernels_when_it_warms_up():
     """The node warms its scorer up as the demo loads: with ``object_tracker: icp`` (numpy's fit is too slow for
-    30 Hz) that switches the process to the compiled kernels, and with the defaults it does not."""
+    30 Hz) or ``object_placement`` (on by default: numpy's fits at the start take it over 150 ms at 640x480) that
+    switches the process to the compiled kernels, and without either it does not."""
     import subprocess
     import sys
 
     from conftest import BAGS
 
-    # One process, the defaults first: a scorer without the object tracker must not compile them.
+    # Per process, a scorer without either first: it must not compile them; then one with the one or the other.
     code = ('import sys; from p2r_ros.config import scorer_config; from p2r_ros.core import EpisodeScorer, kernels; '
             'from p2r_ros.io.demo_source import load_demo; demo = load_demo(sys.argv[1], scorer_config()); '
             'assert demo.groups is not None\n'
-            'for name in ("none", "icp"):\n'
-            '    EpisodeScorer(demo, scorer_config(object_tracker=name)).warm_up(); print(kernels.compiled())')
+            'for cfg in ({"object_placement": False}, eval(sys.argv[2])):\n'
+            '    EpisodeScorer(demo, scorer_config(**cfg)).warm_up(); print(kernels.compiled())')
     demo = str(BAGS / 'drawer-open-v3' / 'demo_00')
-    out = subprocess.run([sys.executable, '-c', code, demo], capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0 and out.stdout.split() == ['False', 'True'], out.stdout + out.stderr
+    for second in ('{}', '{"object_placement": False, "object_tracker": "icp"}'):
+        out = subprocess.run([sys.executable, '-c', code, demo, second], capture_output=True, text=True, timeout=300)
+        assert out.returncode == 0 and out.stdout.split() == ['False', 'True'], second + out.stdout + out.stderr

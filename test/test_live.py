@@ -51,7 +51,7 @@ def rollout():
 
 class Rig:
     """A pipeline fed an RGB-D camera and scoring in 3-D (``point_dims: auto``): the depth path is what
-    most of these tests exercise (the default, 2-D, pairs colour with nothing)."""
+    most of these tests exercise (the default, 2-D, pairs depth only for object_placement)."""
 
     def __init__(self, demo_npz, **values):
         self.clock, self.sink = Clock(), Sink()
@@ -115,21 +115,25 @@ def _live_in_2d_pairs_depth_and_scores_as_offline(demo_npz, rollout, **values):
 
 def test_the_object_tracker_reads_depth_in_2d_and_its_rewards_are_offlines(demo_npz, rollout):
     """With ``object_tracker: icp`` a 2-D episode still pairs depth and camera_info (the fit needs them), and the
-    node's rewards are the offline scorer's; with the 2-D defaults nothing is paired with colour."""
-    plain = Rig(demo_npz, point_dims='2d')
+    node's rewards are the offline scorer's; in 2-D without it and without object_placement nothing is paired with
+    colour."""
+    plain = Rig(demo_npz, point_dims='2d', object_placement=False)
     assert plain.p._pairer.needs == () and not plain.p._pairer.need_info
     plain.close()
-    offline = _live_in_2d_pairs_depth_and_scores_as_offline(demo_npz, rollout, object_tracker='icp')
-    plain_offline = EpisodeScorer(load_demo_npz(str(demo_npz)), scorer_config(point_dims='2d')).score(rollout)
+    offline = _live_in_2d_pairs_depth_and_scores_as_offline(demo_npz, rollout, object_tracker='icp',
+                                                            object_placement=False)
+    plain_offline = EpisodeScorer(load_demo_npz(str(demo_npz)),
+                                  scorer_config(point_dims='2d', object_placement=False)).score(rollout)
     assert list(offline.rewards) != list(plain_offline.rewards)  # the objects' points moved otherwise
 
 
 def test_object_placement_pairs_depth_in_2d_once_the_demo_knows_its_objects_and_its_rewards_are_offlines(demo_npz,
                                                                                                          rollout):
-    """With ``object_placement`` a 2-D episode pairs depth and camera_info once a demo whose points know their
-    objects is loaded (the start finds them again in the depth), so live scores what offline scores."""
-    offline = _live_in_2d_pairs_depth_and_scores_as_offline(demo_npz, rollout, object_placement=True)
-    plain_offline = EpisodeScorer(load_demo_npz(str(demo_npz)), scorer_config(point_dims='2d')).score(rollout)
+    """With ``object_placement`` (the default) a 2-D episode pairs depth and camera_info once a demo whose points
+    know their objects is loaded (the start finds them again in the depth), so live scores what offline scores."""
+    offline = _live_in_2d_pairs_depth_and_scores_as_offline(demo_npz, rollout)
+    plain_offline = EpisodeScorer(load_demo_npz(str(demo_npz)),
+                                  scorer_config(point_dims='2d', object_placement=False)).score(rollout)
     assert list(offline.rewards) != list(plain_offline.rewards)  # the objects' points started elsewhere
 
 
@@ -618,7 +622,7 @@ def test_the_colour_frame_id_tells_another_camera_and_its_matcher(demo_npz):
     from rclpy.serialization import serialize_message
     from rosmsgs import image
 
-    rig = Rig(demo_npz, point_dims='2d')  # colour alone: no depth, no camera_info, no pose
+    rig = Rig(demo_npz, point_dims='2d', use_depth=False)  # colour alone: no depth, no camera_info, no pose
     for bag, says in ((BAGS / 'drawer-open-v3' / 'rollout_000', '(sift)'),
                       (BAGS / 'corner2' / 'drawer-open-v3' / 'rollout_000', '(descriptors)')):
         f = read_frames(bag)[0]

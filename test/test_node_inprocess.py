@@ -63,6 +63,11 @@ class Harness:
         self.end = self.peer.create_client(Trigger, f'{self.ns}/end_episode')
         self.spin_until(lambda: self.start.service_is_ready() and self.end.service_is_ready())
         self.spin_until(lambda: self.node.pipeline.demo_status != 'loading', timeout=120)
+        # A demo whose objects the start finds in the depth (object_placement) makes the node subscribe to depth on
+        # its next tick: frames sent before that subscription matches would not pair.
+        pubs = {'depth': self.pub_depth, 'mask': self.pub_mask}
+        self.spin_until(lambda: all(pubs[r].get_subscription_count() > 0 for r in self.node.pipeline._pairer.needs
+                                    if self.node.pipeline.subscribed(r) == pubs[r].topic_name))
 
     def spin_until(self, cond, timeout=60.0):
         deadline = time.monotonic() + timeout
@@ -209,22 +214,42 @@ def test_frames_without_camera_info_are_named(harness, rollout):
     assert '1 no camera info' in r.message, r.message
 
 
-@pytest.mark.parametrize(('params', 'send'), [
-    ({'point_dims': '2d'}, {'info': False, 'depth': False}),  # a colour camera alone
-    ({}, {}),  # the defaults (2-D points) on an RGB-D camera's topics
-], ids=['2d-colour-only', 'defaults-rgbd'])
-def test_2d_scores_the_colour_stream_alone(demo_npz, rollout, params, send):
-    """2-D points (the default): neither depth nor agent_mask is subscribed, and episodes start without them."""
+@pytest.mark.parametrize('params', [{'use_depth': False}, {'object_placement': False}],
+                         ids=['use_depth-false', 'object_placement-false'])
+def test_2d_scores_the_colour_stream_alone(demo_npz, rollout, params):
+    """2-D points (the default) without object_placement, or with use_depth off: neither depth nor agent_mask is
+    subscribed, and a colour camera alone starts episodes."""
     h = Harness(demo_npz, **params)
     try:
         h.spin_for(0.2)
         assert h.peer.count_subscribers(CAMERA['agent_mask']) == 0
         assert h.peer.count_subscribers(CAMERA['depth/image_raw']) == 0
-        h.send(rollout[0], **send)
+        h.send(rollout[0], info=False, depth=False)
         h.wait_paired(1)
         r = h.call(h.start)
         assert r.success and '2-D' in r.message, r.message
         assert h.call(h.end).success
+    finally:
+        h.close()
+
+
+def test_the_defaults_pair_depth_in_2d_for_object_placement_and_say_so_without_it(demo_npz, rollout):
+    """The defaults (2-D points, object_placement) on an RGB-D camera's topics: once the demo, whose points know
+    their objects, has loaded, depth is subscribed and paired, and episodes start. A colour image without depth is
+    not paired, and the start says why and what to set for a colour camera alone."""
+    h = Harness(demo_npz)
+    try:
+        h.spin_until(lambda: h.peer.count_subscribers(CAMERA['depth/image_raw']) == 1)
+        assert h.peer.count_subscribers(CAMERA['agent_mask']) == 0
+        h.send(rollout[0], info=False, depth=False)
+        h.spin_for(0.8)  # longer than sync_timeout_s
+        r = h.call(h.start)
+        assert r.success and 'none was paired' in r.message and 'object_placement is on' in r.message, r.message
+        assert 'set use_depth: false to score on colour alone' in r.message, r.message
+        h.send(rollout[1])
+        h.wait_paired(1)
+        assert h.call(h.end).success  # the armed start took the paired frame
+        assert len(h.rewards) >= 1
     finally:
         h.close()
 
@@ -482,7 +507,7 @@ def test_a_camera_that_publishes_only_compressed_is_named_with_what_to_set(demo_
 
     from p2r_ros.io.transcode import jpeg_message
 
-    h = Harness(demo_npz, point_dims='2d')
+    h = Harness(demo_npz, point_dims='2d', use_depth=False)  # a colour camera alone
     try:
         pub = h.peer.create_publisher(CompressedImage, CAMERA['color/image_raw'] + '/compressed', 10)
         f = rollout[0]
