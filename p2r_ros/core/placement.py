@@ -23,6 +23,8 @@ model may take in more around the points than the tracker's (``object_placement_
 
 from __future__ import annotations
 
+import concurrent.futures
+
 import cv2
 import numpy as np
 
@@ -40,6 +42,9 @@ MAX_COLOUR_DIFFERENCE = 32.0
 #: The template search runs on frames scaled to at most this many pixels on their longer side (the fit to
 #: the depth then gives the sub-pixel pose).
 SEARCH_SIZE_PX = 256
+#: An episode start's template searches and fits run on this many threads.
+FIT_THREADS = 2
+_POOL: concurrent.futures.ThreadPoolExecutor | None = None
 
 
 def _colour_difference(colours: np.ndarray, X: np.ndarray, rgb: np.ndarray, K: np.ndarray) -> float:
@@ -72,17 +77,32 @@ class _Template:
             self._scaled[f] = (tpl, cv2.merge([mask] * 3))
         return self._scaled[f]
 
-    def step(self, rgb: np.ndarray) -> np.ndarray | None:
-        """``(2,)`` pixels from the object's place in the demo frame to where its colours fit best in ``rgb``."""
-        f = min(1.0, SEARCH_SIZE_PX / max(rgb.shape[:2]))
+    def step(self, image: np.ndarray, f: float) -> np.ndarray | None:
+        """``(2,)`` pixels from the object's place in the demo frame to where its colours fit best in the rollout
+        frame, searched for in ``image``, that frame scaled by ``f`` (:func:`search_image`)."""
         tpl, mask = self._at(f)
-        image = cv2.resize(rgb, None, fx=f, fy=f, interpolation=cv2.INTER_AREA) if f < 1.0 else rgb
         th, tw = tpl.shape[:2]
         if th >= image.shape[0] or tw >= image.shape[1] or (mask[..., 0] > 0).sum() < 4:
             return None
         score = cv2.matchTemplate(image, tpl, cv2.TM_SQDIFF, mask=mask)
         _, _, (u, v), _ = cv2.minMaxLoc(np.nan_to_num(score, nan=np.inf, posinf=np.inf))
         return np.array([u / f - self.x0, v / f - self.y0], np.float32)
+
+
+def search_image(rgb: np.ndarray) -> tuple[np.ndarray, float]:
+    """The rollout frame as the template search sees it (at most :data:`SEARCH_SIZE_PX` on its longer side, made
+    once for all of a frame's objects), and its scale."""
+    f = min(1.0, SEARCH_SIZE_PX / max(rgb.shape[:2]))
+    return (cv2.resize(rgb, None, fx=f, fy=f, interpolation=cv2.INTER_AREA) if f < 1.0 else rgb), f
+
+
+def _fit_pool() -> concurrent.futures.ThreadPoolExecutor:
+    """The threads that run a start's searches and fits side by side (OpenCV's search and the compiled fit release
+    the GIL), made once."""
+    global _POOL
+    if _POOL is None:
+        _POOL = concurrent.futures.ThreadPoolExecutor(max_workers=FIT_THREADS, thread_name_prefix='p2r_placement')
+    return _POOL
 
 
 class _Object:
@@ -129,32 +149,47 @@ class DemoPlacement:
         K = np.asarray(K, np.float64)
         Q = lift_points(depth, K, matched, min_depth=lo, max_depth=hi)
         h, w = depth.shape[:2]
-        for obj in self.objects:
-            idx, known = obj.idx, obj.known
-            starts = []
-            pairs = known & np.isfinite(Q[idx]).all(axis=1)
-            if pairs.sum() >= 3:
-                starts.append((np.eye(3), np.median(Q[idx[pairs]] - obj.P[pairs], axis=0)))
-                R, t, _ = ransac_rigid(obj.P[pairs], Q[idx[pairs]], 2 * FINE_TOLERANCE_M)
-                starts.append((R, t))
-            step = obj.template.step(rgb)
-            if step is not None:
-                Qt = lift_points(depth, K, obj.uv + step, min_depth=lo, max_depth=hi)
-                found = known & np.isfinite(Qt).all(axis=1)
-                if found.sum() >= 3:
-                    starts.append((np.eye(3), np.median(Qt[found] - obj.P[found], axis=0)))
-            fits = [fit_pose(obj.X0, obj.N0, depth, K, R, t, depth_range=self.depth_range)[:3] for R, t in starts]
+        image, f = search_image(rgb) if self.objects else (rgb, 1.0)
+        # Each object's starts, and then every object's fits from every start, are independent: they run side by
+        # side, and give what they give one after the other.
+        starts = [job.result() for job in [_fit_pool().submit(self._starts, obj, Q, image, f, depth, K)
+                                           for obj in self.objects]]
+        jobs = [[_fit_pool().submit(fit_pose, obj.X0, obj.N0, depth, K, R, t, depth_range=self.depth_range)
+                 for R, t in obj_starts] for obj, obj_starts in zip(self.objects, starts)]
+        for obj, obj_jobs in zip(self.objects, jobs):
+            fits = [job.result()[:3] for job in obj_jobs]
             fits = [(R, t, score) for R, t, score in fits if score >= MIN_SCORE_SHARE * len(obj.X0)
                     and _colour_difference(obj.colours, obj.X0 @ R.T + t, rgb, K) <= MAX_COLOUR_DIFFERENCE]
             if not fits:
                 continue
-            R, t, _ = max(fits, key=lambda f: f[2])
+            R, t, _ = max(fits, key=lambda fit: fit[2])
+            idx, known = obj.idx, obj.known
             uv = project_points(obj.P[known] @ R.T + t, K)
             inside = in_image(uv, h, w)
             which = idx[known][inside]
             out[which] = uv[inside]
             placed[which] = True
         return out, placed
+
+    def _starts(self, obj: _Object, Q: np.ndarray, image: np.ndarray, f: float, depth: np.ndarray,
+                K: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Where ``obj``'s fits start: the matches' median step and their robust rigid fit (``Q``, the matched
+        points lifted), and where its template is found in ``image`` (the frame scaled by ``f``)."""
+        lo, hi = self.depth_range
+        idx, known = obj.idx, obj.known
+        starts = []
+        pairs = known & np.isfinite(Q[idx]).all(axis=1)
+        if pairs.sum() >= 3:
+            starts.append((np.eye(3), np.median(Q[idx[pairs]] - obj.P[pairs], axis=0)))
+            R, t, _ = ransac_rigid(obj.P[pairs], Q[idx[pairs]], 2 * FINE_TOLERANCE_M)
+            starts.append((R, t))
+        step = obj.template.step(image, f)
+        if step is not None:
+            Qt = lift_points(depth, K, obj.uv + step, min_depth=lo, max_depth=hi)
+            found = known & np.isfinite(Qt).all(axis=1)
+            if found.sum() >= 3:
+                starts.append((np.eye(3), np.median(Qt[found] - obj.P[found], axis=0)))
+        return starts
 
 
 def place_objects(demo_rgb: np.ndarray, demo_depth: np.ndarray, demo_K: np.ndarray, demo_points: np.ndarray,
