@@ -27,6 +27,8 @@ CAMERA = ['/camera/color/image_raw', '/camera/depth/image_raw', '/camera/color/c
 #: frame can come later than that (the tests wait on events; their deadlines only bound a hang).
 PATIENT = ['-p', 'start_timeout_s:=120.0']
 NODE = [sys.executable, '-m', 'p2r_ros.node', '--ros-args', *PATIENT]
+#: For the tests that publish colour alone: the defaults pair depth with it for a demo that knows its objects.
+COLOUR_ONLY = ['-p', 'use_depth:=false']
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 REMAPS = ['-r', 'color/image_raw:=/camera/color/image_raw', '-r', 'depth/image_raw:=/camera/depth/image_raw',
           '-r', 'color/camera_info:=/camera/color/camera_info', '-r', 'agent_mask:=/camera/agent_mask',
@@ -76,6 +78,25 @@ def _call(node, cli, timeout=60.0):
     node.executor_.spin_until_future_complete(fut, timeout_sec=timeout)
     assert fut.done(), 'service call timed out'
     return fut.result()
+
+
+def _start_when_ready(node, cli, timeout=120.0):
+    """``~/start_episode`` until it succeeds: the node answers 'the demo is loading' until its demo is ready. A call
+    that gets no answer is made again (a request sent as the service is being matched can be lost), within
+    ``timeout`` in all."""
+    deadline = time.monotonic() + timeout
+    while True:
+        fut = cli.call_async(Trigger.Request())
+        node.executor_.spin_until_future_complete(fut, timeout_sec=min(20.0, max(0.1, deadline - time.monotonic())))
+        if not fut.done():
+            cli.remove_pending_request(fut)
+        elif fut.result().success:
+            return fut.result()
+        else:
+            assert 'the demo is loading' in fut.result().message, fut.result().message
+        assert time.monotonic() < deadline, 'the node did not start an episode: ' + (
+            fut.result().message if fut.done() else 'no answer')
+        time.sleep(0.2)
 
 
 def _play_episode(client, bag):
@@ -154,7 +175,7 @@ def test_a_signal_mid_episode_ends_the_episode_and_the_node_exits_0(demo_npz, cl
 
     frames = read_frames(BAGS / TASK / 'rollout_000')[:10]
     log = (tmp_path / 'node.log').open('w')
-    proc = subprocess.Popen([*NODE, '-p', f'demo_path:={demo_npz}',
+    proc = subprocess.Popen([*NODE, '-p', f'demo_path:={demo_npz}', *COLOUR_ONLY,
                              '-r', '__node:=p2r_signalled', *REMAPS], env=dict(os.environ), stdout=log,
                             stderr=subprocess.STDOUT, text=True)
     rewards, returns = [], []
@@ -165,10 +186,7 @@ def test_a_signal_mid_episode_ends_the_episode_and_the_node_exits_0(demo_npz, cl
     start = client.create_client(Trigger, '/p2r_signalled/start_episode')
     try:
         assert start.wait_for_service(timeout_sec=120)
-        deadline = time.monotonic() + 120
-        while not (r := _call(client, start)).success:  # 'the demo is loading' until it is ready
-            assert time.monotonic() < deadline, r.message
-            time.sleep(0.2)
+        _start_when_ready(client, start)
         while pub.get_subscription_count() == 0:
             client.executor_.spin_once(timeout_sec=0.05)
         deadline = time.monotonic() + 120
@@ -210,7 +228,7 @@ def test_faults_mid_episode_publisher_killed_camera_stopped_demo_changed(demo_np
     other = tmp_path / 'other_demo.npz'
     shutil.copy(demo_npz, other)
     log = (tmp_path / 'node.log').open('w')
-    node = subprocess.Popen([*NODE, '-p', f'demo_path:={demo_npz}',
+    node = subprocess.Popen([*NODE, '-p', f'demo_path:={demo_npz}', *COLOUR_ONLY,
                              '-r', '__node:=p2r_faults', *REMAPS], env=dict(os.environ), stdout=log,
                             stderr=subprocess.STDOUT, text=True)
     camera_cmd = [sys.executable, str(ROOT / 'test' / 'camera_publisher.py'), str(BAGS / TASK / 'rollout_000')]
@@ -235,10 +253,7 @@ def test_faults_mid_episode_publisher_killed_camera_stopped_demo_changed(demo_np
 
     try:
         assert start.wait_for_service(timeout_sec=120) and params.wait_for_service(timeout_sec=120)
-        deadline = time.monotonic() + 120
-        while not (r := _call(client, start)).success:  # 'the demo is loading' until it is ready
-            assert time.monotonic() < deadline, r.message
-            time.sleep(0.2)
+        _start_when_ready(client, start)
         cameras.append(subprocess.Popen(camera_cmd, env=camera_env))
         more_rewards(20)
         cameras[0].send_signal(signal.SIGKILL)  # the publisher dies
