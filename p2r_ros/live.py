@@ -482,15 +482,15 @@ class LivePipeline:
             ep = self._episode
             if ep is None:
                 return Answer(False, 'no episode is running; call ~/start_episode first')
+        self._drain(END_DRAIN_S)  # an armed episode, too, may have a frame queued that starts it
+        with self._lock:
+            if self._episode is not ep:  # ended meanwhile by another caller
+                return Answer(False, 'no episode is running; call ~/start_episode first')
             if ep.first_stamp_ns < 0:
                 why = self._why_no_frame(self.clock())  # before _end, which forgets the newest frame
                 self._end(cancelled=True)
                 return Answer(False, 'no episode was running: the armed one was cancelled before a frame started '
                                      f'it ({why})')
-        self._drain(END_DRAIN_S)
-        with self._lock:
-            if self._episode is not ep:  # ended meanwhile by another caller
-                return Answer(False, 'no episode is running; call ~/start_episode first')
             record = self._scorer.end()
             dropped = Counter(self.counters.dropped)
             dropped.subtract(ep.dropped_at_start)

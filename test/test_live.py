@@ -299,10 +299,11 @@ def test_a_camera_pause_mid_episode_is_told_counted_and_the_episode_goes_on(rig,
                                    'max_frame_age_s = 1 s; the longest 5.0 s)'), answer.message
 
 
-def test_a_frame_of_an_ended_episode_never_reaches_the_next(rig, rollout):
+def test_an_end_takes_the_queued_frame_that_starts_an_armed_episode_and_it_never_reaches_the_next(rig, rollout):
     rig.p.start_episode()  # armed
-    rig.send(rollout[1])  # queued for the armed episode
-    assert not rig.p.end_episode().success  # cancelled, before the worker took the frame
+    rig.send(rollout[1])  # queued for the armed episode, not yet taken by the worker
+    answer = rig.p.end_episode()  # the frame came before the end: it starts the episode, which then ends
+    assert answer.success and answer.message.endswith('over 1 frames'), answer.message
     rig.send(rollout[2])
     assert rig.p.start_episode().message.startswith('episode started on the frame stamped 1.075 s')
     rig.send(rollout[3])
