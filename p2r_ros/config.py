@@ -149,10 +149,11 @@ SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
               'and translation2d for 2-D points.', choices=ALIGNMENTS),
     ParamSpec('reward', 'goal_distance', 'Reward formula: the paper\'s goal distance (eq. 1) or an '
               'ablation variant.', choices=REWARDS),
-    ParamSpec('point_dims', '2d', 'Point dimension of the reward: 2d scores in pixels and never reads the '
-              'rollout\'s depth (measured best on the benchmark, tiers A and D: docs/benchmark_findings.md); auto '
-              'uses 3-D when both demo and rollout have depth and intrinsics, else 2-D; 3d refuses frames '
-              'without them. A demo\'s depth, where it has it, still chooses its points (point_selection).',
+    ParamSpec('point_dims', '2d', 'Point dimension of the reward: 2d scores in pixels, and reads the rollout\'s '
+              'depth only to fit the demo\'s objects to it (object_placement at the start, object_tracker icp) '
+              '(measured best on the benchmark, tiers A and D: docs/benchmark_findings.md); auto uses 3-D when '
+              'both demo and rollout have depth and intrinsics, else 2-D; 3d refuses frames without them. A '
+              'demo\'s depth, where it has it, still chooses its points (point_selection).',
               choices=POINT_DIMS),
     ParamSpec('use_agent_mask', True, 'Use the demo\'s agent masks where it has them: drop demo points on the '
               'agent in the first frame, and take the agent covering a demo point for occlusion (the '

@@ -24,12 +24,12 @@ def main() -> int:
     parser.add_argument('--set', action='append', default=[], metavar='NAME=VALUE', help='a scorer parameter')
     args = parser.parse_args()
     tasks = sorted(p.parent for p in BAGS.glob('**/demo_00') if 'corner2' not in p.parts)
+    extra = [x for s in args.set for x in ('--set', s)]
     wrong = 0
     for task in tasks:
         name = task.relative_to(BAGS)
         rollouts = sorted(task.glob('rollout_*')) + sorted((BAGS / 'corner2' / name).glob('rollout_*'))
         with tempfile.TemporaryDirectory() as tmp:
-            extra = [x for s in args.set for x in ('--set', s)]
             log = io.StringIO()
             with contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
                 rc = rescore_main(['--demo', str(task / 'demo_00'), '--out', tmp, *map(str, rollouts), '--no-plots',
@@ -37,7 +37,7 @@ def main() -> int:
             if rc != 0:
                 print(f'{name}: rescoring failed:\n{log.getvalue()}', file=sys.stderr)
                 return 1
-            rows = list(csv.DictReader(open(Path(tmp) / 'summary.csv')))
+            rows = list(csv.DictReader(io.StringIO((Path(tmp) / 'summary.csv').read_text())))
         won = [float(r['return']) for r in rows if r['sim_success'] == 'True']
         lost = [float(r['return']) for r in rows if r['sim_success'] != 'True']
         ok = not won or not lost or min(won) > max(lost)

@@ -322,7 +322,7 @@ class EpisodeScorer:
 
     def _place_objects(self, demo: DemoTracks, frame: Frame, matched: np.ndarray) -> None:
         """``object_placement``: each demo object's matched points moved, in place in ``matched``, to where the
-        object is found in the rollout's first frame (:func:`p2r_ros.core.placement.place_objects`). Only with
+        object is found in the rollout's first frame (:meth:`p2r_ros.core.placement.DemoPlacement.place`). Only with
         the demo's own camera, and depth on both sides."""
         if not self.places_objects or demo is not self.demo or not frame.has_3d or self.other_camera(frame):
             return
