@@ -9,7 +9,7 @@ import pytest
 
 from p2r_ros.config import scorer_config
 from p2r_ros.core.episode import EpisodeScorer
-from p2r_ros.core.placement import place_objects
+from p2r_ros.core.placement import DemoPlacement, place_objects
 from p2r_ros.core.types import DemoTracks, Frame
 
 H, W = 96, 128
@@ -52,6 +52,12 @@ def test_a_plain_object_carried_by_the_floors_features_is_put_back_on_itself():
                                 K, matched, radius_px=12, depth_range=(0.1, 4.0))
     assert placed.all()
     np.testing.assert_allclose(out, pts + np.float32([21, 9]), atol=0.5)
+    # The template search started ahead (as a start runs it beside the matcher) gives the same placement.
+    placement = DemoPlacement(demo.rgb, demo.depth, K, pts, np.zeros(len(pts), int), radius_px=12,
+                              depth_range=(0.1, 4.0))
+    ahead = placement.place(rollout.rgb, rollout.depth, K, matched, steps=placement.search(rollout.rgb))
+    np.testing.assert_array_equal(ahead[0], out)
+    np.testing.assert_array_equal(ahead[1], placed)
 
 
 def test_an_object_that_is_not_there_is_left_where_it_was_matched_and_points_without_an_object_too():

@@ -246,12 +246,15 @@ class EpisodeScorer:
         demo, warnings = self.demo_for(frame)
         warnings += self._size_check(demo, frame, dims)
         alignment_name = resolve_alignment(self.config.alignment, dims)
+        steps = None
         if demo is not self.demo and self.config.view_match == 'geometry':
             # Calibrated cameras: the demo's points lie where the rollout camera sees them.
             result = MatchResult(demo.tracks_2d[0].copy(), np.ones(demo.num_points, np.float32))
             matcher_name = 'geometry'
         else:
             matcher, matcher_name = self.matcher, self.config.matcher
+            # object_placement's template searches need no match: they run while the matcher does.
+            steps = self._demo_placement().search(frame.rgb) if self._will_place(demo, frame) else None
             if demo is self.demo and self.other_camera(frame):
                 # Another camera, and the demo was not moved into its view: the cross-view matcher.
                 matcher, matcher_name, more = self.cross_view_matcher()
@@ -262,7 +265,7 @@ class EpisodeScorer:
         h, w = frame.size
         matched[:, 0] = np.clip(matched[:, 0], 0, w - 1)
         matched[:, 1] = np.clip(matched[:, 1], 0, h - 1)
-        self._place_objects(demo, frame, matched)
+        self._place_objects(demo, frame, matched, steps)
         if dims == 3:
             x0 = lift_points(frame.depth, frame.K, matched, min_depth=self.config.min_depth_m,
                              max_depth=self.config.max_depth_m)
@@ -313,6 +316,12 @@ class EpisodeScorer:
         return StartResult(reward, matched, self._confidence, alignment, dims, warnings, matcher_name)
 
     @property
+    def objects_read_depth(self) -> bool:
+        """Whether a rollout's depth serves the demo's objects, in 2-D too: the object tracker fits them to it, or
+        the start finds them again in it (:attr:`places_objects`). A demo whose points know no objects needs none."""
+        return tracks_objects(self.config, self.demo.groups) or self.places_objects
+
+    @property
     def places_objects(self) -> bool:
         """Whether an episode start finds the demo's objects again in the rollout's depth (``object_placement``,
         a demo whose points know their objects, with its first frame's depth): a live rollout then needs depth."""
@@ -320,13 +329,17 @@ class EpisodeScorer:
         return bool(self.config.object_placement and demo.groups is not None and demo.first_depth is not None
                     and demo.K is not None)
 
-    def _place_objects(self, demo: DemoTracks, frame: Frame, matched: np.ndarray) -> None:
+    def _will_place(self, demo: DemoTracks, frame: Frame) -> bool:
+        """Whether this start places the demo's objects: only with the demo's own camera, and depth on both sides."""
+        return self.places_objects and demo is self.demo and frame.has_3d and not self.other_camera(frame)
+
+    def _place_objects(self, demo: DemoTracks, frame: Frame, matched: np.ndarray, steps: Any = None) -> None:
         """``object_placement``: each demo object's matched points moved, in place in ``matched``, to where the
-        object is found in the rollout's first frame (:meth:`p2r_ros.core.placement.DemoPlacement.place`). Only with
-        the demo's own camera, and depth on both sides."""
-        if not self.places_objects or demo is not self.demo or not frame.has_3d or self.other_camera(frame):
+        object is found in the rollout's first frame (:meth:`p2r_ros.core.placement.DemoPlacement.place`;
+        ``steps``: its template searches, started beside the matcher)."""
+        if not self._will_place(demo, frame):
             return
-        matched[:] = self._demo_placement().place(frame.rgb, frame.depth, frame.K, matched)[0]
+        matched[:] = self._demo_placement().place(frame.rgb, frame.depth, frame.K, matched, steps=steps)[0]
 
     def _demo_placement(self) -> DemoPlacement:
         """The demo's side of ``object_placement`` (its objects' models and templates), built once per demo (by

@@ -100,19 +100,23 @@ def region_near(points: np.ndarray, depth: np.ndarray, radius: int, *, tolerance
     point's (the point's own surface, not what lies behind its edge)."""
     h, w = depth.shape[:2]
     out = np.zeros((h, w), bool)
-    zs = sample_depth(depth, points, min_depth=min_depth, max_depth=max_depth)
-    for (u, v), zp in zip(np.asarray(points, np.float64), zs):
-        if not np.isfinite(zp):
-            continue
-        x0, x1 = max(0, int(u) - radius), min(w, int(u) + radius + 1)
-        y0, y1 = max(0, int(v) - radius), min(h, int(v) + radius + 1)
-        if x0 >= x1 or y0 >= y1:
-            continue
-        yy, xx = np.mgrid[y0:y1, x0:x1]
-        z = depth[y0:y1, x0:x1]
-        with np.errstate(invalid='ignore'):
-            near = ((xx - u) ** 2 + (yy - v) ** 2 <= radius ** 2) & (np.abs(z - zp) <= tolerance)
-        out[y0:y1, x0:x1] |= near
+    pts = np.asarray(points, np.float64).reshape(-1, 2)
+    zs = sample_depth(depth, pts, min_depth=min_depth, max_depth=max_depth)
+    keep = np.isfinite(zs) & np.isfinite(pts).all(axis=1)
+    if not keep.any():
+        return out
+    pts, zs = pts[keep], zs[keep]
+    # Every point's window at once: the pixels int(u) + dx, int(v) + dy with |dx|, |dy| <= radius.
+    d = np.arange(-radius, radius + 1)
+    shape = (len(pts), len(d), len(d))
+    x = np.broadcast_to(pts[:, 0].astype(int)[:, None, None] + d[None, None, :], shape)
+    y = np.broadcast_to(pts[:, 1].astype(int)[:, None, None] + d[None, :, None], shape)
+    inside = (x >= 0) & (x < w) & (y >= 0) & (y < h)
+    z = depth[np.clip(y, 0, h - 1), np.clip(x, 0, w - 1)]
+    with np.errstate(invalid='ignore'):
+        near = inside & ((x - pts[:, 0, None, None]) ** 2 + (y - pts[:, 1, None, None]) ** 2 <= radius ** 2) & (
+            np.abs(z - zs[:, None, None]) <= tolerance)
+    out[y[near], x[near]] = True
     return out
 
 

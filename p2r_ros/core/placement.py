@@ -140,20 +140,29 @@ class DemoPlacement:
             colours = demo_rgb[pixels[:, 1], pixels[:, 0]].astype(np.float32)
             self.objects.append(_Object(idx, demo_points[idx], P[idx], X0, N0, colours, _Template(demo_rgb, region)))
 
-    def place(self, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray,
-              matched: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def search(self, rgb: np.ndarray) -> concurrent.futures.Future:
+        """Start the search for every object's template in the rollout's first frame ``rgb``, on a thread of its
+        own: it needs no match, so it runs while the matcher does. Its result is :meth:`place`'s ``steps``."""
+        def steps() -> list[np.ndarray | None]:
+            image, f = search_image(rgb) if self.objects else (rgb, 1.0)
+            return [obj.template.step(image, f) for obj in self.objects]
+
+        return _fit_pool().submit(steps)
+
+    def place(self, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, matched: np.ndarray, *,
+              steps: concurrent.futures.Future | None = None) -> tuple[np.ndarray, np.ndarray]:
         """``(n, 2)`` the points (the placed objects' moved, the others as ``matched``, the matcher's) and
-        ``(n,) bool`` which moved, in the rollout's first frame ``rgb``, ``depth`` and ``K``."""
+        ``(n,) bool`` which moved, in the rollout's first frame ``rgb``, ``depth`` and ``K``; ``steps``:
+        :meth:`search` of the same ``rgb``, started earlier (by default it is started here)."""
         lo, hi = self.depth_range
         out, placed = np.array(matched, np.float32), np.zeros(len(matched), bool)
         K = np.asarray(K, np.float64)
+        found = (self.search(rgb) if steps is None else steps).result()
         Q = lift_points(depth, K, matched, min_depth=lo, max_depth=hi)
         h, w = depth.shape[:2]
-        image, f = search_image(rgb) if self.objects else (rgb, 1.0)
-        # Each object's starts, and then every object's fits from every start, are independent: they run side by
-        # side, and give what they give one after the other.
-        starts = [job.result() for job in [_fit_pool().submit(self._starts, obj, Q, image, f, depth, K)
-                                           for obj in self.objects]]
+        # Every object's fits from every start are independent: they run side by side, and give what they give one
+        # after the other.
+        starts = [self._starts(obj, Q, step, depth, K) for obj, step in zip(self.objects, found)]
         jobs = [[_fit_pool().submit(fit_pose, obj.X0, obj.N0, depth, K, R, t, depth_range=self.depth_range)
                  for R, t in obj_starts] for obj, obj_starts in zip(self.objects, starts)]
         for obj, obj_jobs in zip(self.objects, jobs):
@@ -171,10 +180,10 @@ class DemoPlacement:
             placed[which] = True
         return out, placed
 
-    def _starts(self, obj: _Object, Q: np.ndarray, image: np.ndarray, f: float, depth: np.ndarray,
+    def _starts(self, obj: _Object, Q: np.ndarray, step: np.ndarray | None, depth: np.ndarray,
                 K: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
         """Where ``obj``'s fits start: the matches' median step and their robust rigid fit (``Q``, the matched
-        points lifted), and where its template is found in ``image`` (the frame scaled by ``f``)."""
+        points lifted), and where its template was found (``step``, in pixels; None where it was not)."""
         lo, hi = self.depth_range
         idx, known = obj.idx, obj.known
         starts = []
@@ -183,7 +192,6 @@ class DemoPlacement:
             starts.append((np.eye(3), np.median(Q[idx[pairs]] - obj.P[pairs], axis=0)))
             R, t, _ = ransac_rigid(obj.P[pairs], Q[idx[pairs]], 2 * FINE_TOLERANCE_M)
             starts.append((R, t))
-        step = obj.template.step(image, f)
         if step is not None:
             Qt = lift_points(depth, K, obj.uv + step, min_depth=lo, max_depth=hi)
             found = known & np.isfinite(Qt).all(axis=1)
