@@ -8,7 +8,7 @@
     # --- reward pipeline (also read by p2r-rescore / p2r-demo --config)
     grid_size: 32
     tracker: "lk"
-    object_tracker: "none"
+    object_tracker: "icp"
     object_model_radius: 1.0
     object_model_margin: 4.0
     object_model_growth: false

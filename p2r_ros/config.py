@@ -102,11 +102,12 @@ SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec('grid_size', 32, 'Seeds an N x N grid of points on the first demo frame (the paper uses 20; 32 '
               'measured better at 128x128, docs/benchmarks.md).', low=2, high=100),
     ParamSpec('tracker', 'lk', 'Point tracker backend.', choices=TRACKERS),
-    ParamSpec('object_tracker', 'none', 'RGB-D frames: icp tracks the points of each demo object (the rigid and the '
+    ParamSpec('object_tracker', 'icp', 'RGB-D frames: icp tracks the points of each demo object (the rigid and the '
               'departure selections group them) as one rigid body, fitted to the depth image by point-to-plane ICP '
               '(p2r_ros.core.objtrack), in the demo and in the rollouts (which then read their depth, also for 2-D '
-              'points); other points, and frames without depth, stay with the tracker. none: the tracker '
-              'alone (docs/benchmark_findings.md).', choices=OBJECT_TRACKERS),
+              'points, where the demo knows its objects); other points, and frames without depth, stay with the '
+              'tracker. none: the tracker alone, the fast option (160-200 Hz at 640x480 against 30 Hz; it ranks a '
+              'little lower on tiers A, D and K, docs/benchmark_findings.md).', choices=OBJECT_TRACKERS),
     ParamSpec('object_model_radius', 1.0, 'object_tracker icp: an object\'s model is its surface within this many '
               'seed-grid steps of its points in the first frame. 0.5 takes in less of what lies around a small '
               'part and tracks the oracle\'s points better, but not the demo\'s kept points, and ranks no better '
@@ -278,8 +279,8 @@ NODE_PARAMETERS: tuple[ParamSpec, ...] = (
               'depth/image_raw) or compressedDepth (compressed_depth_image_transport\'s PNG, 16UC1 or 32FC1, on '
               'depth/image_raw/compressedDepth).', choices=DEPTH_TRANSPORTS, applies=NOW),
     ParamSpec('use_depth', True, 'Subscribe to depth/image_raw and pair it with colour and camera_info (with '
-              'point_dims 2d only where object_tracker is icp, or object_placement is on and the demo\'s points '
-              'know their objects; off scores 2-D points on colour alone). agent_mask is subscribed only while '
+              'point_dims 2d only where the demo\'s points know their objects and object_tracker is icp or '
+              'object_placement is on; off scores 2-D points on colour alone). agent_mask is subscribed only while '
               'agent_occlusion is on with the lk tracker, the one user of a rollout mask.'),
     ParamSpec('sync_tolerance_s', DEFAULT_TOLERANCE_S, 'Largest stamp difference at which depth and mask pair with a '
               'colour image.', low=0.0, high=10.0, unit='s', applies=NOW),

@@ -680,10 +680,10 @@ class LivePipeline:
     # -- pairing ---------------------------------------------------------------------------------
     def _pairer_needs(self) -> tuple[tuple[str, ...], bool]:
         cfg, ncfg = self._scorer_cfg, self._node_cfg
-        # 3-D points need depth, and so does the object tracker (in 2-D too: it fits each object to the depth), and
-        # so does a demo whose objects the start finds again in the depth (object_placement), as offline.
-        places = self._scorer is not None and self._scorer.places_objects
-        depth = ncfg.use_depth and (cfg.point_dims != '2d' or cfg.object_tracker == 'icp' or places)
+        # 3-D points need depth, and so do a demo's objects (in 2-D too): the object tracker fits each to the depth,
+        # and the start finds each again in it (object_placement), as offline.
+        objects = self._scorer is not None and self._scorer.objects_read_depth
+        depth = ncfg.use_depth and (cfg.point_dims != '2d' or objects)
         mask = cfg.tracker == 'lk' and cfg.agent_occlusion  # the one user of a rollout mask
         # A camera of known pose needs its K to see the demo from there, in 2-D too: frames wait for camera_info.
         info = depth or (self._camera_pose is not None and cfg.view_warp != 'off')
@@ -702,6 +702,9 @@ class LivePipeline:
         """Why no frame can start an episode now (resolved topic names, the last problem and its age)."""
         t = self.topics
         with_what = ''.join(f' (with {t.of(r)})' for r in self._pairer.needs)
+        # A problem seen before the last episode ended belongs to that episode, not to this start.
+        current = self._problem is not None and self._problem.at_ns >= self._ended_ns
+        problem = self._problem.aged(now) if current else ''
         if self._latest is not None:
             age = (now - self._latest.received_ns) / 1e9
             why = (f'the newest frame on {t.color}{with_what} arrived {age:.1f} s ago (more than '
@@ -710,29 +713,32 @@ class LivePipeline:
             why = f'images arrive on {t.color} but none was paired{with_what}'
             dropped = _summary(self.counters.dropped)
             why += f' (dropped so far: {dropped})' if dropped else ''
-            why += self._depth_in_2d_hint()
+            why += self._depth_in_2d_hint(advise='use_depth: false' not in problem)
         elif self._ended_once:
             why = f'no frame on {t.color} since the last episode ended'
         else:
             why = f'no frame received yet on {self.subscribed("color")}{with_what}'
             hint = self._transport_hint()
             why += f'; {hint}' if hint else ''
-        # A problem seen before the last episode ended belongs to that episode, not to this start.
-        if self._problem is not None and self._problem.at_ns >= self._ended_ns:
-            why += f'; last problem: {self._problem.aged(now)}'
+        if problem:
+            why += f'; last problem: {problem}'
         return why
 
-    def _depth_in_2d_hint(self) -> str:
-        """Why 2-D points wait for depth here, and how to score a colour camera alone ('' where 2-D does not pair
-        depth, or where no frame lacked it)."""
+    def _depth_in_2d_hint(self, *, advise: bool = True) -> str:
+        """Why 2-D points wait for depth here, and (with ``advise``, where the last problem does not say it) how to
+        score a colour camera alone; '' where 2-D does not pair depth, or where no frame lacked it."""
         if self._scorer_cfg.point_dims != '2d' or 'depth' not in self._pairer.needs:
             return ''
         if not (self.counters.dropped['unpaired_depth'] or self.counters.dropped['no_camera_info']):
             return ''
-        why = 'object_tracker is icp' if self._scorer_cfg.object_tracker == 'icp' else (
-            'object_placement is on and the demo knows its objects')
-        return (f'; 2-D points pair depth and camera_info here ({why}): publish {self.subscribed("depth")} and '
-                f'{self.topics.camera_info}, or set use_depth: false to score on colour alone')
+        cfg = self._scorer_cfg
+        uses = ' and '.join(name for name, on in (('object_tracker icp', cfg.object_tracker == 'icp'),
+                                                   ('object_placement', cfg.object_placement)) if on)
+        why = f'; 2-D points pair depth and camera_info here (the demo knows its objects, for {uses})'
+        if not advise:
+            return why
+        return (f'{why}: publish {self.subscribed("depth")} and {self.topics.camera_info}, or set use_depth: false to '
+                'score on colour alone')
 
     def _transport_hint(self) -> str:
         """Where a camera publishes a stream in a type or transport that the node does not read: what to set

@@ -256,9 +256,9 @@ def test_rotation_is_rodrigues():
 
 
 def test_a_scorer_that_fits_objects_compiles_the_kernels_when_it_warms_up():
-    """The node warms its scorer up as the demo loads: with ``object_tracker: icp`` (numpy's fit is too slow for
-    30 Hz) or ``object_placement`` (on by default: numpy's fits at the start take it over 150 ms at 640x480) that
-    switches the process to the compiled kernels, and without either it does not."""
+    """The node warms its scorer up as the demo loads: with ``object_tracker: icp`` (the default; numpy's fit is
+    too slow for 30 Hz) or ``object_placement`` (on by default: numpy's fits at the start take it over 150 ms at
+    640x480) that switches the process to the compiled kernels, and without either it does not."""
     import subprocess
     import sys
 
@@ -268,9 +268,9 @@ def test_a_scorer_that_fits_objects_compiles_the_kernels_when_it_warms_up():
     code = ('import sys; from p2r_ros.config import scorer_config; from p2r_ros.core import EpisodeScorer, kernels; '
             'from p2r_ros.io.demo_source import load_demo; demo = load_demo(sys.argv[1], scorer_config()); '
             'assert demo.groups is not None\n'
-            'for cfg in ({"object_placement": False}, eval(sys.argv[2])):\n'
+            'for cfg in ({"object_placement": False, "object_tracker": "none"}, eval(sys.argv[2])):\n'
             '    EpisodeScorer(demo, scorer_config(**cfg)).warm_up(); print(kernels.compiled())')
     demo = str(BAGS / 'drawer-open-v3' / 'demo_00')
-    for second in ('{}', '{"object_placement": False, "object_tracker": "icp"}'):
+    for second in ('{}', '{"object_placement": False}', '{"object_tracker": "none"}'):
         out = subprocess.run([sys.executable, '-c', code, demo, second], capture_output=True, text=True, timeout=300)
         assert out.returncode == 0 and out.stdout.split() == ['False', 'True'], second + out.stdout + out.stderr

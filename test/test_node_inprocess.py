@@ -214,11 +214,11 @@ def test_frames_without_camera_info_are_named(harness, rollout):
     assert '1 no camera info' in r.message, r.message
 
 
-@pytest.mark.parametrize('params', [{'use_depth': False}, {'object_placement': False}],
-                         ids=['use_depth-false', 'object_placement-false'])
+@pytest.mark.parametrize('params', [{'use_depth': False}, {'object_placement': False, 'object_tracker': 'none'}],
+                         ids=['use_depth-false', 'no-object-placement-or-tracker'])
 def test_2d_scores_the_colour_stream_alone(demo_npz, rollout, params):
-    """2-D points (the default) without object_placement, or with use_depth off: neither depth nor agent_mask is
-    subscribed, and a colour camera alone starts episodes."""
+    """2-D points (the default) without object_placement and the object tracker, or with use_depth off: neither
+    depth nor agent_mask is subscribed, and a colour camera alone starts episodes."""
     h = Harness(demo_npz, **params)
     try:
         h.spin_for(0.2)
@@ -234,9 +234,9 @@ def test_2d_scores_the_colour_stream_alone(demo_npz, rollout, params):
 
 
 def test_the_defaults_pair_depth_in_2d_for_object_placement_and_say_so_without_it(demo_npz, rollout):
-    """The defaults (2-D points, object_placement) on an RGB-D camera's topics: once the demo, whose points know
-    their objects, has loaded, depth is subscribed and paired, and episodes start. A colour image without depth is
-    not paired, and the start says why and what to set for a colour camera alone."""
+    """The defaults (2-D points, object_tracker icp, object_placement) on an RGB-D camera's topics: once the demo,
+    whose points know their objects, has loaded, depth is subscribed and paired, and episodes start. A colour image
+    without depth is not paired, and the start says why and what to set for a colour camera alone."""
     h = Harness(demo_npz)
     try:
         h.spin_until(lambda: h.peer.count_subscribers(CAMERA['depth/image_raw']) == 1)
@@ -244,8 +244,9 @@ def test_the_defaults_pair_depth_in_2d_for_object_placement_and_say_so_without_i
         h.send(rollout[0], info=False, depth=False)
         h.spin_for(0.8)  # longer than sync_timeout_s
         r = h.call(h.start)
-        assert r.success and 'none was paired' in r.message and 'object_placement is on' in r.message, r.message
-        assert 'set use_depth: false to score on colour alone' in r.message, r.message
+        assert r.success and 'none was paired' in r.message, r.message
+        assert 'the demo knows its objects, for object_tracker icp and object_placement' in r.message, r.message
+        assert r.message.count('set use_depth: false') == 1, r.message  # said once, by the hint or the last problem
         h.send(rollout[1])
         h.wait_paired(1)
         assert h.call(h.end).success  # the armed start took the paired frame

@@ -90,7 +90,8 @@ def test_without_depth_the_objects_hold_and_without_groups_the_tracker_is_unchan
     inner = make_tracker(icp)
     assert object_tracker(inner, np.full(len(pts), -1), 128, icp, use_agent_mask=False) is inner
     assert object_tracker(inner, None, 128, icp, use_agent_mask=False) is inner
-    assert object_tracker(inner, np.zeros(len(pts), int), 128, scorer_config(), use_agent_mask=False) is inner
+    assert object_tracker(inner, np.zeros(len(pts), int), 128, scorer_config(object_tracker='none'),
+                          use_agent_mask=False) is inner
     assert isinstance(object_tracker(inner, np.zeros(len(pts), int), 128, icp, use_agent_mask=False), ObjectTracker)
 
 

@@ -59,7 +59,10 @@ def test_rows_and_ranks(results):
             mean = sum(float(r['reward']) for r in rows) / len(rows)
             assert mean == pytest.approx(float(s['return']), rel=1e-9)
             voc = value_order_correlation(np.array([float(r['reward']) for r in rows]))
-            assert float(s['voc']) == pytest.approx(voc, abs=1e-4) and -1.0 <= voc <= 1.0
+            if np.isnan(voc):  # a constant curve (the stopped drawer, which the object tracker holds still)
+                assert s['voc'] == '' and len({r['reward'] for r in rows}) == 1, s
+            else:
+                assert float(s['voc']) == pytest.approx(voc, abs=1e-4) and -1.0 <= voc <= 1.0
         top = (d / 'top_k.txt').read_text().split()
         assert top == [s['path'] for s in summary[:2]]
 

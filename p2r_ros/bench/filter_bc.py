@@ -25,8 +25,8 @@ import numpy as np
 
 from p2r_ros.errors import P2RError
 
-#: The methods compared: P2R (its default tracker is Lucas-Kanade, so ``p2r`` and ``p2r_lk`` choose alike while
-#: that holds), the baselines of the quality bench, the simulator's own reward, and a random choice.
+#: The methods compared: P2R (by default with the object tracker, and with Lucas-Kanade alone: ``p2r_lk``), the
+#: baselines of the quality bench, the simulator's own reward, and a random choice.
 DEFAULT_METHODS = ('p2r', 'p2r_lk', 'pixel_mse', 'hudor_plus', 'oracle', 'env', 'random')
 KS = (10, 20, 40)
 #: Evaluation seeds start here: the recorder's dataset seeds are 10 000 * (task index + 1) + 100 + i.

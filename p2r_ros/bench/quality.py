@@ -30,9 +30,10 @@ from p2r_ros.sim.dataset import task_dirs
 
 #: name -> (kind, scorer overrides, description)
 METHODS: dict[str, tuple[str, dict[str, Any], str]] = {
-    'p2r': ('p2r', {}, 'P2R, default config (2-D points, rigid point selection, sift within one camera and '
-            'descriptors across cameras, goal distance)'),
-    'p2r_lk': ('p2r', {'tracker': 'lk'}, 'P2R with the Lucas-Kanade tracker (the fast option)'),
+    'p2r': ('p2r', {}, 'P2R, default config (2-D points, rigid point selection, each object tracked in the depth and '
+            'placed at the start, sift within one camera and descriptors across cameras, goal distance)'),
+    'p2r_lk': ('p2r', {'tracker': 'lk', 'object_tracker': 'none'}, 'P2R with the Lucas-Kanade tracker alone, '
+               'without the object tracker (the fast option)'),
     'p2r_ptrack': ('p2r', {'tracker': 'ptrack'}, 'P2R with the ptrack tracker (trained here: p2r-train tracker)'),
     'p2r_3d': ('p2r', {'point_dims': 'auto'}, 'P2R with 3-D points (metres) and the rollout\'s rigid filter'),
     'p2r_motion': ('p2r', {'point_selection': 'motion', 'departure_check': False}, 'P2R keeping the moving tracks '
@@ -42,7 +43,7 @@ METHODS: dict[str, tuple[str, dict[str, Any], str]] = {
     'p2r_departure': ('p2r', {'departure_check': True}, 'P2R with the departure check (where the rigid selection '
                       'keeps nothing, the moving points whose surface the depth shows leaving)'),
     'p2r_icp': ('p2r', {'object_tracker': 'icp'}, 'P2R with each demo object\'s points tracked as one rigid body '
-                'in the depth (object_tracker icp), in the demo and the rollouts'),
+                'in the depth (object_tracker icp, the default), in the demo and the rollouts'),
     'p2r_departure_icp': ('p2r', {'departure_check': True, 'object_tracker': 'icp'}, 'P2R with the departure check '
                           'and object_tracker icp'),
     'p2r_icp_grow': ('p2r', {'object_tracker': 'icp', 'object_model_margin': 0.25, 'object_model_growth': True},
