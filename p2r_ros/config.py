@@ -106,8 +106,8 @@ SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
               'departure selections group them) as one rigid body, fitted to the depth image by point-to-plane ICP '
               '(p2r_ros.core.objtrack), in the demo and in the rollouts (which then read their depth, also for 2-D '
               'points, where the demo knows its objects); other points, and frames without depth, stay with the '
-              'tracker. none: the tracker alone, the fast option (160-200 Hz at 640x480 against 30 Hz; it ranks a '
-              'little lower on tiers A, D and K, docs/benchmark_findings.md).', choices=OBJECT_TRACKERS),
+              'tracker. none: the tracker alone, the fast option (the node sustains 200 Hz at 640x480 RGB-D against 60 '
+              'Hz, docs/performance.md; it ranks a little lower on tiers A, D and K, docs/benchmark_findings.md).', choices=OBJECT_TRACKERS),
     ParamSpec('object_model_radius', 1.0, 'object_tracker icp: an object\'s model is its surface within this many '
               'seed-grid steps of its points in the first frame. 0.5 takes in less of what lies around a small '
               'part and tracks the oracle\'s points better, but not the demo\'s kept points, and ranks no better '

@@ -114,9 +114,9 @@ def _live_in_2d_pairs_depth_and_scores_as_offline(demo_npz, rollout, **values):
 
 
 def test_the_object_tracker_reads_depth_in_2d_and_its_rewards_are_offlines(demo_npz, rollout):
-    """With ``object_tracker: icp`` (the default) a 2-D episode still pairs depth and camera_info (the fit needs them), and the
-    node's rewards are the offline scorer's; in 2-D without it and without object_placement nothing is paired with
-    colour."""
+    """With ``object_tracker: icp`` (the default) a 2-D episode still pairs depth and camera_info (the fit needs
+    them), and the node's rewards are the offline scorer's; in 2-D without it and without object_placement nothing
+    is paired with colour."""
     plain = Rig(demo_npz, point_dims='2d', object_placement=False, object_tracker='none')
     assert plain.p._pairer.needs == () and not plain.p._pairer.need_info
     plain.close()

@@ -83,7 +83,7 @@ class EpisodeScorer:
         frame (its features, when they keep any). With ``object_tracker: icp``, or ``object_placement`` and a demo
         that knows its objects, switch the process to the compiled kernels (:func:`p2r_ros.core.kernels.use_compiled`):
         numpy's fit costs about 60 ms a frame at 640x480, the compiled one about 10 (docs/performance.md)."""
-        if tracks_objects(self.config, self.demo.groups) or self.places_objects:
+        if self.objects_read_depth:
             kernels.use_compiled()
         if self.places_objects:
             self._demo_placement()
@@ -265,7 +265,9 @@ class EpisodeScorer:
         h, w = frame.size
         matched[:, 0] = np.clip(matched[:, 0], 0, w - 1)
         matched[:, 1] = np.clip(matched[:, 1], 0, h - 1)
-        self._place_objects(demo, frame, matched, steps)
+        if steps is not None:
+            # object_placement: each demo object's matched points moved to where it is found in this frame.
+            matched[:] = self._demo_placement().place(frame.rgb, frame.depth, frame.K, matched, steps=steps)[0]
         if dims == 3:
             x0 = lift_points(frame.depth, frame.K, matched, min_depth=self.config.min_depth_m,
                              max_depth=self.config.max_depth_m)
@@ -330,16 +332,9 @@ class EpisodeScorer:
                     and demo.K is not None)
 
     def _will_place(self, demo: DemoTracks, frame: Frame) -> bool:
-        """Whether this start places the demo's objects: only with the demo's own camera, and depth on both sides."""
+        """Whether this start places the demo's objects (:meth:`p2r_ros.core.placement.DemoPlacement.place`): only
+        with the demo's own camera, and depth on both sides."""
         return self.places_objects and demo is self.demo and frame.has_3d and not self.other_camera(frame)
-
-    def _place_objects(self, demo: DemoTracks, frame: Frame, matched: np.ndarray, steps: Any = None) -> None:
-        """``object_placement``: each demo object's matched points moved, in place in ``matched``, to where the
-        object is found in the rollout's first frame (:meth:`p2r_ros.core.placement.DemoPlacement.place`;
-        ``steps``: its template searches, started beside the matcher)."""
-        if not self._will_place(demo, frame):
-            return
-        matched[:] = self._demo_placement().place(frame.rgb, frame.depth, frame.K, matched, steps=steps)[0]
 
     def _demo_placement(self) -> DemoPlacement:
         """The demo's side of ``object_placement`` (its objects' models and templates), built once per demo (by
