@@ -82,15 +82,20 @@ def _call(node, cli, timeout=60.0):
 
 def _start_when_ready(node, cli, timeout=120.0):
     """``~/start_episode`` until it succeeds: the node answers 'the demo is loading' until its demo is ready. A call
-    that gets no answer is made again (a request sent as the service is being matched can be lost), within
-    ``timeout`` in all."""
+    that gets no answer is made again (a request sent as the service is being matched can be lost, and so can its
+    answer), within ``timeout`` in all. After a call with no answer, 'an episode is already armed' means that the lost
+    call armed it. Returns the answer that armed or started the episode."""
     deadline = time.monotonic() + timeout
+    unanswered = False
     while True:
         fut = cli.call_async(Trigger.Request())
         node.executor_.spin_until_future_complete(fut, timeout_sec=min(20.0, max(0.1, deadline - time.monotonic())))
         if not fut.done():
             cli.remove_pending_request(fut)
+            unanswered = True
         elif fut.result().success:
+            return fut.result()
+        elif unanswered and fut.result().message.startswith('an episode is already armed'):
             return fut.result()
         else:
             assert 'the demo is loading' in fut.result().message, fut.result().message
@@ -106,15 +111,8 @@ def _play_episode(client, bag):
     start = client.create_client(Trigger, '/p2r_reward/start_episode')
     end = client.create_client(Trigger, '/p2r_reward/end_episode')
     assert start.wait_for_service(timeout_sec=120) and end.wait_for_service(timeout_sec=120)
-    deadline = time.monotonic() + 120
-    while True:  # the node answers 'loading' until its demo is ready, then arms: the next frame starts the episode
-        r = _call(client, start)
-        if r.success:
-            break
-        assert 'the demo is loading' in r.message, r.message
-        assert time.monotonic() < deadline, r.message
-        time.sleep(0.2)
-    assert r.message.startswith('episode armed: no frame'), r.message
+    r = _start_when_ready(client, start)  # 'loading' until the demo is ready, then armed: the next frame starts it
+    assert r.message.startswith(('episode armed: no frame', 'an episode is already armed')), r.message
     # The bag's camera pose first (latched): the node then sees the demo from the rollout's camera, as offline.
     player = subprocess.Popen([sys.executable, '-m', 'p2r_ros.cli.play', str(bag), '--rate', '0.5',
                                '--topics', *CAMERA, '--camera-pose', '/camera/camera_pose'],
