@@ -165,10 +165,11 @@ SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
               '(docs/benchmark_findings.md).', choices=POINT_SELECTIONS),
     ParamSpec('departure_check', False, 'RGB-D demos, where the rigid selection keeps nothing: keep only the moving '
               'points whose surface the depth shows leaving their first-frame pixel (something farther comes into '
-              'view there), however their tracks moved, so that a still background point the tracker drags along '
-              'never passes; where fewer than 3 pass, the motion selection as it is. Its points lie on the moved '
-              'objects far more often, and rank worse end to end with the lk tracker, which cannot follow '
-              'them (docs/benchmark_findings.md), so it is off by default.'),
+              'view there), so that a still background point the tracker drags along never passes, with dense '
+              'seeds wherever the depth shows that (a part that moves a few pixels under the gripper); where fewer '
+              'than 3 pass, the motion selection as it is. Its points lie on the moved objects far more often, and '
+              'rank worse end to end, because the trackers cannot follow a part the gripper covers '
+              '(docs/benchmark_findings.md), so it is off by default.'),
     ParamSpec('max_demo_points', 48, 'The rigid selection keeps at most this many points per object, spread '
               'over it (more cost more tracking per rollout frame).', low=3, high=10000),
     ParamSpec('rigid_filter', True, 'Keep the rollout\'s points to the motion of the demo object they lie on '

@@ -289,8 +289,9 @@ def test_on_the_bundled_drawer_a_small_model_is_widened_and_follows_the_pull():
 
 def test_an_object_the_fit_holds_still_is_told_from_one_it_follows():
     """Two objects that the selection's motions move 10 cm: the object tracker follows the first (8 cm) and holds
-    the second within 1 cm of its start, so only the second's points are held still; without the selection's
-    motions (the departure selection's groups) nothing is."""
+    the second within 1 cm of its start, so only the second's points are held still. The departure selection's
+    groups, whose motion only the depth saw, are held still where the fit moves them less than a bound in pixels
+    (min_motion_px): a handle that the fit moves 0.1 px is, a door it swings 15 px is not."""
     from p2r_ros.core.demo import _held_still
 
     H = 20
@@ -303,7 +304,11 @@ def test_an_object_the_fit_holds_still_is_told_from_one_it_follows():
     tracked[5, 3] = np.nan  # a frame where the fit did not see the point
     group = np.array([0, 0, 0, 1, 1, 1])
     assert _held_still(selected, tracked, group).tolist() == [False] * 3 + [True] * 3
-    assert not _held_still(None, tracked, group).any()
+    handle = np.zeros((H, 3, 2)) + ramp * [0.1, 0.0]  # the fit of tier A's first faucet demo, in pixels
+    door = np.zeros((H, 3, 2)) + ramp * [15.0, 0.0]
+    assert _held_still(None, handle, np.zeros(3, int), least=2.0).all()
+    assert not _held_still(None, door, np.zeros(3, int), least=2.0).any()
+    assert not _held_still(None, handle, np.zeros(3, int)).any()  # no bound: nothing is held
 
 
 def test_an_object_the_demos_fit_held_still_is_left_to_the_point_tracker_in_the_rollouts(monkeypatch):

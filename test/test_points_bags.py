@@ -16,9 +16,10 @@ MISSES = {
     # to the motion selection, whose points the arm dragged (docs/benchmark_findings.md). The departure
     # check keeps the door's points instead (below); it is off by default.
     'door-open-v3': 'the door is lost while the arm swings it: fallback to the motion selection',
-    # The button moves 5 px, under the gripper: no rigid motion is seen, and the depth never shows its cap
-    # leaving (the gripper covers it while it moves) (docs/benchmark_findings.md).
-    'button-press-topdown-v3': 'the button moves a few pixels under the gripper: no rigid motion, no departure',
+    # The button moves 5 px, under the gripper: no rigid motion is seen, and the selection falls back to the
+    # motion selection. The depth shows its cap leaving where the gripper leaves it in view: the departure
+    # check seeds it densely there and keeps its points (below; docs/benchmark_findings.md).
+    'button-press-topdown-v3': 'the button moves a few pixels under the gripper: no rigid motion',
 }
 
 
@@ -31,11 +32,26 @@ def test_kept_demo_points_lie_on_the_moved_body(task):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize('task', [
-    pytest.param(t, marks=pytest.mark.xfail(reason=MISSES[t], strict=True)) if t == 'button-press-topdown-v3' else t
-    for t in ('drawer-open-v3', 'door-open-v3', 'button-press-topdown-v3', 'kitchen/slide-cabinet')])
+@pytest.mark.parametrize('task', ['drawer-open-v3', 'door-open-v3', 'button-press-topdown-v3', 'kitchen/slide-cabinet'])
 def test_with_the_departure_check_the_kept_points_lie_on_the_moved_body(task):
     _check_precision(task, scorer_config(departure_check=True))
+
+
+@pytest.mark.slow
+def test_the_departure_check_seeds_a_part_that_moves_a_few_pixels_under_the_gripper():
+    """The button's cap moves 5 px, under the gripper: its brightness changes lie within the agent's reach and seed
+    nothing there, but the depth shows its surface leaving. The departure check seeds it densely and keeps it."""
+    from p2r_ros.core.demo import changed_region, departed_region
+
+    frames, truth = _load(BAGS / 'button-press-topdown-v3' / 'demo_00')
+    cfg = scorer_config(departure_check=True)
+    cap = np.isin(truth.segmentation[0].astype(int) - 1, truth.moved_bodies)
+    departed = departed_region(frames, cfg)
+    assert departed.sum() >= 0.5 * cap.sum() and (departed & cap).sum() >= 0.9 * departed.sum()
+    assert (changed_region(frames, cfg) & cap).sum() < 0.1 * cap.sum()  # why the dense seeds missed it before
+    sel = select_seeds(frames, cfg)
+    assert sel.counts['departed_seeds'] > 0 and sel.counts['departure_selection'] == 1
+    assert np.isin(truth.body_at(sel.seeds[sel.keep]), truth.moved_bodies).all(), sel.counts
 
 
 def _check_precision(task, cfg):

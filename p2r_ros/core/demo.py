@@ -148,7 +148,9 @@ def select_task_points(
             where given, the others are stationary, whatever their tracks did. With it and agent masks, the
             agent is the masks' alone: the motion-onset heuristic would take an object that the agent
             reaches early for the agent. With it, tracks that are hidden for long or at the end are not
-            dropped as lost: the departure vouches for them (an object the gripper holds is hidden at the end).
+            dropped as lost: the departure vouches for them (an object the gripper holds is hidden at the end);
+            and a track is stationary below ``min_motion_px`` alone, not below ``min_motion_fraction`` of the
+            larger motions in view.
 
     Returns:
         ``(N,) bool`` keep flags, and counts of what was dropped and why.
@@ -173,7 +175,10 @@ def select_task_points(
         unexplained = ~visible & ~near_agent if have_masks else ~visible
         lost |= _longest_run(unexplained) > max(3, H // 10)
     moving_ref = np.percentile(max_disp[~agent], 90) if (~agent).any() else 0.0
-    threshold = max(config.min_motion_px, config.min_motion_fraction * moving_ref)
+    # Where the depth vouches for the motion, a track need only move ``min_motion_px``: a part that moves a few
+    # pixels (a button's cap, 3 px tracked) is not held to a share of what the larger motions in view moved.
+    threshold = config.min_motion_px if departed is not None else max(config.min_motion_px,
+                                                                      config.min_motion_fraction * moving_ref)
     stationary = max_disp < threshold
     if frames is not None:
         stationary |= unchanged_at_seeds(frames, tracks[0], use_masks=have_masks)
@@ -284,6 +289,35 @@ def changed_region(frames: Sequence[Frame], config: Any) -> np.ndarray:
     return opened > 0
 
 
+def departed_region(frames: Sequence[Frame], config: Any, *, min_frames: int = 2) -> np.ndarray:
+    """``(H, W) bool``: first-frame pixels whose surface the depth shows leaving (:func:`departed_at_seeds`'s test,
+    at every pixel): farther than in the first frame by more than the depth tolerance in at least ``min_frames``
+    later frames. Nothing in front of a surface can make it look farther, so this holds only where the surface
+    itself went: the task's objects where they were, and the agent where it was in the first frame (left out where
+    masks are known). It finds an object that moves a few pixels under the gripper, where brightness changes
+    (:func:`changed_region`) lie within the agent's reach. Empty without depth."""
+    first = frames[0]
+    if first.depth is None:
+        return np.zeros(first.size, bool)
+    d0 = np.nan_to_num(first.depth.astype(np.float32), nan=0.0)
+    valid0 = (d0 >= config.min_depth_m) & (d0 <= config.max_depth_m)
+    tol = config.depth_tolerance_m + config.depth_tolerance_fraction * d0
+    farther = np.zeros(first.size, np.int32)
+    for f in frames[1:]:
+        if f.depth is None:
+            continue
+        d = np.nan_to_num(f.depth.astype(np.float32), nan=0.0)
+        farther += (valid0 & (d > d0 + tol) & (d <= config.max_depth_m)).astype(np.int32)
+    region = farther >= min_frames
+    if _uses_masks([f.agent_mask for f in frames], config):
+        region &= ~dilate_mask(first.agent_mask, config.agent_mask_dilate_px + 1)
+    # An opening by a 2x2 square, which keeps the region where it is: OpenCV anchors both steps of an even kernel
+    # at the same corner, so its MORPH_OPEN moves the region a pixel down and right.
+    square = np.ones((2, 2), np.uint8)
+    opened = cv2.dilate(cv2.erode(region.astype(np.uint8), square, anchor=(0, 0)), square, anchor=(1, 1))
+    return opened > 0
+
+
 #: At most this many extra seeds are put into the region that changed.
 MAX_DENSE_SEEDS = 800
 
@@ -382,10 +416,15 @@ def _objects_tracked(frames: Sequence[Frame], sel: SeedSelection, config: Any) -
     tracker = object_tracker(_demo_tracker(config), sel.group[idx], frames[0].size[1], config,
                              use_agent_mask=bool(config.use_agent_mask))
     tracks, visible, tracks_3d = track_sequence(tracker, frames, sel.seeds[idx], with_3d=True)
-    held = _held_still(sel.tracks_3d[:, idx] if sel.tracks_3d is not None else None, tracks_3d, sel.group[idx])
+    # The rigid selection's objects: against their motion, in metres. The departure selection's: the depth saw each
+    # of their surfaces leave, so a fit that moves one less than min_motion_px lost it.
+    if sel.tracks_3d is not None:
+        held = _held_still(sel.tracks_3d[:, idx], tracks_3d, sel.group[idx])
+    else:
+        held = _held_still(None, tracks, sel.group[idx], least=config.min_motion_px)
     if held.any():  # the fit held still an object that the selection saw move: its motion's tracks stay
         tracks[:, held], visible[:, held] = sel.tracks[:, idx[held]], sel.visible[:, idx[held]]
-        tracks_3d[:, held] = sel.tracks_3d[:, idx[held]]
+        tracks_3d[:, held] = sel.tracks_3d[:, idx[held]] if sel.tracks_3d is not None else np.nan
         sel.counts['object_tracker_held_still'] = int(held.sum())
         sel.held_groups = tuple(int(g) for g in np.unique(sel.group[idx[held]]))
     sel.tracks = sel.tracks.copy()
@@ -403,15 +442,16 @@ def _objects_tracked(frames: Sequence[Frame], sel: SeedSelection, config: Any) -
 MIN_TRACKED_MOTION_SHARE = 0.25
 
 
-def _held_still(selected: np.ndarray | None, tracked: np.ndarray, group: np.ndarray) -> np.ndarray:
-    """``(n,) bool``: the points of each object whose tracks by the object tracker (``tracked``, ``(H, n, 3)``)
+def _held_still(selected: np.ndarray | None, tracked: np.ndarray, group: np.ndarray, *, least: float = 0.0
+                ) -> np.ndarray:
+    """``(n,) bool``: the points of each object whose tracks by the object tracker (``tracked``, ``(H, n, d)``)
     move less than :data:`MIN_TRACKED_MOTION_SHARE` of what the rigid selection's motion moved them (``selected``,
-    ``(H, n, 3)``, None: nothing to compare, as for the departure selection's groups). The selection keeps only
-    objects it saw move, so a fit that holds one still has lost it (on the bundled drawer, two objects of one
-    drawer: the fit of one stayed 13.5 px behind, while the motion that found it ended within 1 px)."""
+    ``(H, n, d)``, in the same units), or, with ``selected`` None (the departure selection's groups, whose motion
+    only the depth saw), less than ``least`` (pixels). The selection keeps only objects it saw move, so a fit that
+    holds one still has lost it (on the bundled drawer, two objects of one drawer: the fit of one stayed 13.5 px
+    behind, while the motion that found it ended within 1 px; tier A's faucet handle, with the departure check:
+    the fit moved it 0.1 px, the truth 19 px)."""
     held = np.zeros(len(group), bool)
-    if selected is None:
-        return held
 
     def reach(X: np.ndarray) -> float:
         with np.errstate(invalid='ignore'):
@@ -420,8 +460,9 @@ def _held_still(selected: np.ndarray | None, tracked: np.ndarray, group: np.ndar
 
     for g in np.unique(group):
         m = group == g
-        moved, fitted = reach(selected[:, m]), reach(tracked[:, m])
-        if np.isfinite(moved) and np.isfinite(fitted) and fitted < MIN_TRACKED_MOTION_SHARE * moved:
+        fitted = reach(tracked[:, m])
+        bound = least if selected is None else MIN_TRACKED_MOTION_SHARE * reach(selected[:, m])
+        if np.isfinite(bound) and np.isfinite(fitted) and fitted < bound:
             held |= m
     return held
 
@@ -438,6 +479,14 @@ def _departed_selection(frames: Sequence[Frame], config: Any,
     for them). At most ``max_demo_points`` are kept, spread over the kept region."""
     h, w = frames[0].size
     seeds, tracks, visible = tracked if tracked is not None else _tracked_seeds(frames, config)
+    # Dense seeds where the depth shows a surface leaving and the scene's changes put none: a part that moves a few
+    # pixels under the gripper (a button's cap, a faucet's handle), whose changes all lie within the agent's reach.
+    # All are tracked again together: a hidden point follows its visible neighbours (tier A's button: alone, its
+    # cap's new seeds moved 0.3-1.3 px; among the others 2-5 px, as the cap did).
+    more = dense_seeds(departed_region(frames, config) & ~changed_region(frames, config), w / config.grid_size)
+    if len(more):
+        seeds = np.vstack([seeds, more]).astype(np.float32)
+        tracks, visible = track_sequence(_demo_tracker(config), frames, seeds)
     departed = departed_at_seeds(frames, seeds, config)
     keep, counts = select_task_points(tracks, visible, [f.agent_mask for f in frames], config, frames=frames,
                                       departed=departed)
@@ -446,7 +495,8 @@ def _departed_selection(frames: Sequence[Frame], config: Any,
         keep[np.setdiff1d(idx, idx[_spread(seeds[idx], config.max_demo_points)])] = False
     group = np.full(len(seeds), -1)
     group[keep] = _clusters(seeds[keep], 2.0 * w / config.grid_size)
-    counts.update({'dense_seeds': int(len(seeds) - config.grid_size ** 2), 'departed': int(departed.sum()),
+    counts.update({'dense_seeds': int(len(seeds) - config.grid_size ** 2), 'departed_seeds': int(len(more)),
+                   'departed': int(departed.sum()),
                    'kept': int(keep.sum()),
                    'departure_selection': 1, 'departure_groups': int(group.max() + 1)})
     return SeedSelection(seeds, tracks, visible, keep, counts, group=group)
