@@ -174,11 +174,11 @@ def select_task_points(
         lost = (visible.mean(axis=0) < 0.5) | ~visible[-max(1, H // 5):].any(axis=0)
         unexplained = ~visible & ~near_agent if have_masks else ~visible
         lost |= _longest_run(unexplained) > max(3, H // 10)
-    moving_ref = np.percentile(max_disp[~agent], 90) if (~agent).any() else 0.0
     # Where the depth vouches for the motion, a track need only move ``min_motion_px``: a part that moves a few
     # pixels (a button's cap, 3 px tracked) is not held to a share of what the larger motions in view moved.
-    threshold = config.min_motion_px if departed is not None else max(config.min_motion_px,
-                                                                      config.min_motion_fraction * moving_ref)
+    threshold = config.min_motion_px
+    if departed is None and (~agent).any():
+        threshold = max(threshold, config.min_motion_fraction * np.percentile(max_disp[~agent], 90))
     stationary = max_disp < threshold
     if frames is not None:
         stationary |= unchanged_at_seeds(frames, tracks[0], use_masks=have_masks)
@@ -424,7 +424,8 @@ def _objects_tracked(frames: Sequence[Frame], sel: SeedSelection, config: Any) -
         held = _held_still(None, tracks, sel.group[idx], least=config.min_motion_px)
     if held.any():  # the fit held still an object that the selection saw move: its motion's tracks stay
         tracks[:, held], visible[:, held] = sel.tracks[:, idx[held]], sel.visible[:, idx[held]]
-        tracks_3d[:, held] = sel.tracks_3d[:, idx[held]] if sel.tracks_3d is not None else np.nan
+        if sel.tracks_3d is not None:
+            tracks_3d[:, held] = sel.tracks_3d[:, idx[held]]
         sel.counts['object_tracker_held_still'] = int(held.sum())
         sel.held_groups = tuple(int(g) for g in np.unique(sel.group[idx[held]]))
     sel.tracks = sel.tracks.copy()
