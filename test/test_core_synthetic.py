@@ -348,6 +348,18 @@ def test_departure_is_seen_where_a_surface_leaves_not_where_an_arm_passes():
     assert not departed_at_seeds(flying, seeds, scorer_config())[~inside(1.5)].any()
 
 
+def test_the_departed_region_is_opened_where_it_is():
+    """The opening by a 2x2 square drops specks and keeps every 2x2 block where it lies (OpenCV's MORPH_OPEN with
+    an even kernel moves it a pixel down and right)."""
+    from p2r_ros.core.demo import open_2x2
+
+    region = np.zeros((12, 12), bool)
+    region[3:7, 2:5] = True  # a 4x3 block
+    region[9, 9] = region[0, 11] = True  # specks
+    assert (open_2x2(region) == np.pad(np.ones((4, 3), bool), ((3, 5), (2, 7)))).all()
+    assert not open_2x2(np.zeros((5, 5), bool)).any() and open_2x2(np.ones((5, 5), bool)).all()
+
+
 @pytest.mark.parametrize('masks', [True, False])
 def test_departure_selection_keeps_the_object_and_not_the_dragged_table(masks):
     """Where no rigid object is kept, the kept points are those whose surface the depth saw leave: the

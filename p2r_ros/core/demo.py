@@ -19,7 +19,7 @@ import numpy as np
 
 from p2r_ros import __version__
 from p2r_ros.config import config_to_dict
-from p2r_ros.core.geometry import fill_nan_over_time, lift_points, valid_depth_fraction
+from p2r_ros.core.geometry import depth_tolerance, fill_nan_over_time, lift_points, valid_depth_fraction
 from p2r_ros.core.objtrack import object_tracker, tracks_objects
 from p2r_ros.core.track import dilate_mask, make_tracker, mask_at, sample_image, to_gray, track_sequence
 from p2r_ros.core.types import DemoTracks, Frame
@@ -106,7 +106,7 @@ def departed_at_seeds(frames: Sequence[Frame], seeds: np.ndarray, config: Any, *
         return np.zeros(n, bool)
     rng = {'min_depth': config.min_depth_m, 'max_depth': config.max_depth_m, 'radius': 1}
     d0 = sample_depth(frames[0].depth, seeds, **rng)
-    tol = config.depth_tolerance_m + config.depth_tolerance_fraction * np.nan_to_num(d0, nan=0.0)
+    tol = depth_tolerance(config, np.nan_to_num(d0, nan=0.0))
     farther = np.zeros(n, int)
     for f in frames[1:]:
         if f.depth is None:
@@ -281,10 +281,13 @@ def changed_region(frames: Sequence[Frame], config: Any) -> np.ndarray:
         c = np.abs(g0 - cv2.GaussianBlur(to_gray(f.rgb), (3, 3), 0).astype(np.int16)) > 20
         if d0 is not None and f.depth is not None:
             d1 = np.nan_to_num(f.depth, nan=0.0)
-            c |= (d0 > 0) & (d1 > 0) & (np.abs(d0 - d1) > config.depth_tolerance_m + config.depth_tolerance_fraction * d0)
+            c |= (d0 > 0) & (d1 > 0) & (np.abs(d0 - d1) > depth_tolerance(config, d0))
         if masks:
             c &= ~agent0 & ~dilate_mask(f.agent_mask, reach)
         changed |= c
+    # OpenCV's MORPH_OPEN with this even kernel moves the region a pixel down and right. Opened where it is
+    # (open_2x2), the rigid selection measured worse (precision on tier A, the ranking on tier D; "Directions
+    # measured" in docs/benchmark_findings.md), so the shifted opening stays.
     opened = cv2.morphologyEx(changed.astype(np.uint8), cv2.MORPH_OPEN, np.ones((2, 2), np.uint8))
     return opened > 0
 
@@ -301,7 +304,7 @@ def departed_region(frames: Sequence[Frame], config: Any, *, min_frames: int = 2
         return np.zeros(first.size, bool)
     d0 = np.nan_to_num(first.depth.astype(np.float32), nan=0.0)
     valid0 = (d0 >= config.min_depth_m) & (d0 <= config.max_depth_m)
-    tol = config.depth_tolerance_m + config.depth_tolerance_fraction * d0
+    tol = depth_tolerance(config, d0)
     farther = np.zeros(first.size, np.int32)
     for f in frames[1:]:
         if f.depth is None:
@@ -311,8 +314,13 @@ def departed_region(frames: Sequence[Frame], config: Any, *, min_frames: int = 2
     region = farther >= min_frames
     if _uses_masks([f.agent_mask for f in frames], config):
         region &= ~dilate_mask(first.agent_mask, config.agent_mask_dilate_px + 1)
-    # An opening by a 2x2 square, which keeps the region where it is: OpenCV anchors both steps of an even kernel
-    # at the same corner, so its MORPH_OPEN moves the region a pixel down and right.
+    return open_2x2(region)
+
+
+def open_2x2(region: np.ndarray) -> np.ndarray:
+    """``region`` (bool) opened by a 2x2 square, where it is: what survives is every 2x2 block that lies wholly
+    inside. OpenCV anchors both steps of an even kernel at the same corner, so its MORPH_OPEN would move the
+    region a pixel down and right; here the erosion and the dilation take opposite corners."""
     square = np.ones((2, 2), np.uint8)
     opened = cv2.dilate(cv2.erode(region.astype(np.uint8), square, anchor=(0, 0)), square, anchor=(1, 1))
     return opened > 0

@@ -88,6 +88,12 @@ def lift_points(
 _NO_HOLD = np.zeros((0, 3))
 
 
+def depth_tolerance(config, depth):
+    """How far apart two depths may lie and still be one surface: ``depth_tolerance_m`` plus
+    ``depth_tolerance_fraction`` of ``depth`` (metres; a scalar or an array, as ``depth``)."""
+    return config.depth_tolerance_m + config.depth_tolerance_fraction * depth
+
+
 def valid_depth_fraction(depth: np.ndarray, *, min_depth: float, max_depth: float) -> float:
     """Fraction of pixels of ``depth`` that hold a usable value."""
     ok = (depth > 0) & (depth >= min_depth) & (depth <= max_depth)  # NaN, inf and 0 (no return) are not

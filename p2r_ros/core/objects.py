@@ -34,7 +34,7 @@ from typing import Any, Sequence
 import cv2
 import numpy as np
 
-from p2r_ros.core.geometry import lift_points, unproject
+from p2r_ros.core.geometry import depth_tolerance, lift_points, unproject
 from p2r_ros.core.geometry import project_points as project
 from p2r_ros.core.rigid import kabsch, kabsch_batch
 from p2r_ros.core.track import dilate_mask
@@ -289,7 +289,7 @@ def refine_motion(frames: Sequence[Frame], X0: np.ndarray, normals0: np.ndarray,
     lo, hi = config.min_depth_m, config.max_depth_m
     ok0 = np.isfinite(X0).all(axis=1)
     X0, normals0, measured = X0[ok0], normals0[ok0], measured[:, ok0]
-    tol = config.depth_tolerance_m + config.depth_tolerance_fraction * float(np.nanmedian(X0[:, 2]))
+    tol = depth_tolerance(config, float(np.nanmedian(X0[:, 2])))
     R0, t0 = R, t
     R, t = R.copy(), t.copy()
     for f in range(1, H):
@@ -335,7 +335,7 @@ def find_objects(frames: Sequence[Frame], seeds: np.ndarray, tracks: np.ndarray,
     X = measured(tracks, visible)
     ok = np.isfinite(X).all(axis=2)
     f_px = float(K[0, 0])
-    tol = config.depth_tolerance_m + config.depth_tolerance_fraction * np.nan_to_num(z0, nan=1.0)  # (N,)
+    tol = depth_tolerance(config, np.nan_to_num(z0, nan=1.0))  # (N,)
     fit_threshold = tol + 1.5 * np.nan_to_num(z0, nan=1.0) / f_px  # a pixel and a half, plus depth noise
     usable = ~agent & np.isfinite(X0).all(axis=1)
 
@@ -471,7 +471,7 @@ def surface_regions(frame: Frame, config: Any) -> np.ndarray:
     edges and on the agent): each is a piece of one surface, which moves as one."""
     rgb = frame.rgb.astype(np.int16)
     z = np.nan_to_num(frame.depth.astype(np.float64), nan=0.0)
-    tol = config.depth_tolerance_m + config.depth_tolerance_fraction * z
+    tol = depth_tolerance(config, z)
     edge = z <= 0
     for dv, du in ((0, 1), (1, 0)):
         a = (slice(0, z.shape[0] - dv), slice(0, z.shape[1] - du))
