@@ -348,7 +348,7 @@ def test_departure_is_seen_where_a_surface_leaves_not_where_an_arm_passes():
     assert not departed_at_seeds(flying, seeds, scorer_config())[~inside(1.5)].any()
 
 
-def test_the_departed_region_is_opened_where_it_is():
+def test_open_2x2_drops_specks_and_keeps_blocks_where_they_lie():
     """The opening by a 2x2 square drops specks and keeps every 2x2 block where it lies (OpenCV's MORPH_OPEN with
     an even kernel moves it a pixel down and right)."""
     from p2r_ros.core.demo import open_2x2

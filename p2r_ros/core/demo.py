@@ -19,7 +19,8 @@ import numpy as np
 
 from p2r_ros import __version__
 from p2r_ros.config import config_to_dict
-from p2r_ros.core.geometry import depth_tolerance, fill_nan_over_time, lift_points, valid_depth_fraction
+from p2r_ros.core.geometry import (depth_tolerance, fill_nan_over_time, lift_points, sample_depth,
+                                   valid_depth_fraction)
 from p2r_ros.core.objtrack import object_tracker, tracks_objects
 from p2r_ros.core.track import dilate_mask, make_tracker, mask_at, sample_image, to_gray, track_sequence
 from p2r_ros.core.types import DemoTracks, Frame
@@ -99,8 +100,6 @@ def departed_at_seeds(frames: Sequence[Frame], seeds: np.ndarray, config: Any, *
     A surface that moves only towards the camera, or within its own outline, does not pass.
     Seeds without valid depth in the first frame do not pass. Frames without depth are skipped.
     """
-    from p2r_ros.core.geometry import sample_depth
-
     n = len(seeds)
     if n == 0 or frames[0].depth is None:
         return np.zeros(n, bool)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from p2r_ros.core import kernels
@@ -88,7 +90,7 @@ def lift_points(
 _NO_HOLD = np.zeros((0, 3))
 
 
-def depth_tolerance(config, depth):
+def depth_tolerance(config: Any, depth: float | np.ndarray) -> float | np.ndarray:
     """How far apart two depths may lie and still be one surface: ``depth_tolerance_m`` plus
     ``depth_tolerance_fraction`` of ``depth`` (metres; a scalar or an array, as ``depth``)."""
     return config.depth_tolerance_m + config.depth_tolerance_fraction * depth
