@@ -13,6 +13,7 @@
     object_model_margin: 4.0
     object_model_growth: false
     object_model_widen: true
+    object_goal_check: false
     matcher: "sift"
     cross_view_matcher: "descriptors"
     view_warp: "auto"
@@ -25,6 +26,7 @@
     use_agent_mask: true
     point_selection: "rigid"
     departure_check: false
+    rigid_draws: 1
     max_demo_points: 48
     rigid_filter: true
     object_placement: true

@@ -126,6 +126,11 @@ SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
               'margin together, up to twice the radius, so that its fit still holds with most of it covered. On '
               'tier A it takes the drawer\'s ranking from 0.18 to 0.61 (episode Spearman); no model of tier D is '
               'that small (docs/benchmark_findings.md).'),
+    ParamSpec('object_goal_check', False, 'object_tracker icp, a demo\'s rigid objects: where the fit puts an '
+              'object\'s points, in the demo\'s last frame, on no object that the demo played backward finds, the '
+              'rigid selection\'s motion (which passed that check) keeps their tracks, and the rollouts leave the '
+              'object to the point tracker. With rigid_draws 4 it mends tier A\'s door goal (40 -> 11 px); with one '
+              'draw it changes only tier A\'s drawer, a little worse (docs/benchmark_findings.md), so it is off.'),
     ParamSpec('matcher', 'sift', 'Demo-to-rollout correspondence backend (sift measured best across the '
               'appearance gap, docs/benchmark_findings.md).', choices=MATCHERS),
     ParamSpec('cross_view_matcher', 'descriptors', 'The matcher where the demo\'s camera is not the rollout\'s and '
@@ -170,6 +175,13 @@ SCORER_PARAMETERS: tuple[ParamSpec, ...] = (
               'than 3 pass, the motion selection as it is. Its points lie on the moved objects far more often, and '
               'rank worse end to end, because the trackers cannot follow a part the gripper covers '
               '(docs/benchmark_findings.md), so it is off by default.'),
+    ParamSpec('rigid_draws', 1, 'RGB-D demos: the rigid selection\'s search for moving objects (a RANSAC) is drawn '
+              'again with a new random seed, on the same tracks, while it keeps nothing, up to this many times; an '
+              'object passes the backward check when the demo played backward finds it in any of as many draws. '
+              'Whether one draw finds an object that the arm covered for a while is luck. With 4 the kept points lie '
+              'on the moved objects more often (tiers A and D), and tier A and the bundled door rank worse, because '
+              'the trackers do not follow the door\'s face (docs/benchmark_findings.md), so 1 is the default. A draw '
+              'costs a search, not a tracking.', low=1, high=64),
     ParamSpec('max_demo_points', 48, 'The rigid selection keeps at most this many points per object, spread '
               'over it (more cost more tracking per rollout frame).', low=3, high=10000),
     ParamSpec('rigid_filter', True, 'Keep the rollout\'s points to the motion of the demo object they lie on '

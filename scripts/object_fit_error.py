@@ -2,8 +2,8 @@
 
     python scripts/object_fit_error.py .cache/bench/tierA/drawer-open-v3/demo_0[012]
 
-For each demo bag (recorded by ``p2r-sim`` with ground truth): the points the rigid selection keeps on its
-objects, and at eleven frames spread over the demo the median distance of their tracks from the true ones
+For each demo bag (recorded by ``p2r-sim`` with ground truth): the points the rigid search finds on its
+objects (the draw that finds the most, before the backward check), and at eleven frames spread over the demo the median distance of their tracks from the true ones
 (px at 256x256), the share of them that the truth shows visible, and their true displacement from the first
 frame. A diagnostic of where an object's fitted motion leaves the object (docs/benchmark_findings.md).
 """
@@ -16,14 +16,18 @@ import numpy as np
 
 from p2r_ros.bench.points import _load
 from p2r_ros.config import scorer_config
-from p2r_ros.core.demo import _find_objects
+from p2r_ros.core.demo import _find_objects, _object_tracks
 
 
 def main(paths: list[str]) -> int:
     config = scorer_config()
     for path in paths:
         frames, truth = _load(path)
-        seeds, _, _, objects, _ = _find_objects(frames, config)
+        tracked = _object_tracks(frames, config)
+        seeds = tracked[0]
+        # The draw of the search that finds the most object points (before the backward check).
+        objects = max((_find_objects(frames, tracked, config, d)[0] for d in range(config.rigid_draws)),
+                      key=lambda o: int((o.group >= 0).sum()))
         kept = objects.group >= 0
         print(f'{path}: {int(kept.sum())} points on {len(set(objects.group[kept]))} object(s)')
         if not kept.any():

@@ -13,8 +13,8 @@ from p2r_ros.core.demo import select_seeds
 MISSES = {
     # The rigid selection finds the door, but its motion loses the door while the arm swings it open
     # (a few frames, mostly covered): the demo played backward disagrees, and the selection falls back
-    # to the motion selection, whose points the arm dragged (docs/benchmark_findings.md). The departure
-    # check keeps the door's points instead (below); it is off by default.
+    # to the motion selection, whose points the arm dragged (docs/benchmark_findings.md). Drawn again
+    # (rigid_draws, below) or with the departure check (below), the door's points are kept; both are off.
     'door-open-v3': 'the door is lost while the arm swings it: fallback to the motion selection',
     # The button moves 5 px, under the gripper: no rigid motion is seen, and the selection falls back to the
     # motion selection. The depth shows its cap leaving where the gripper leaves it in view: the departure
@@ -61,6 +61,20 @@ def _check_precision(task, cfg):
     assert len(kept) >= 3
     on_moved = np.isin(truth.body_at(kept), truth.moved_bodies)
     assert on_moved.mean() >= 0.8, f'{on_moved.sum()} of {len(kept)} kept points on the moved body; {sel.counts}'
+
+
+@pytest.mark.slow
+def test_the_rigid_search_drawn_again_finds_the_door_that_its_first_draw_loses():
+    """The first RANSAC draw's motion loses the door while the arm swings it (mostly covered), the demo played
+    backward disagrees, and one draw alone falls back on the motion selection's dragged points. Drawn again on the
+    same tracks, the search keeps the door."""
+    frames, truth = _load(BAGS / 'door-open-v3' / 'demo_00')
+    once = select_seeds(frames, scorer_config(rigid_draws=1))
+    assert once.counts.get('fallback_motion') == 1 and once.counts['rigid_draws'] == 1, once.counts
+    sel = select_seeds(frames, scorer_config(rigid_draws=4))
+    assert sel.counts['rigid_draws'] > 1 and 'fallback_motion' not in sel.counts, sel.counts
+    kept = sel.seeds[sel.keep]
+    assert len(kept) >= 3 and np.isin(truth.body_at(kept), truth.moved_bodies).all(), sel.counts
 
 
 @pytest.mark.slow

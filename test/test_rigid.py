@@ -124,3 +124,35 @@ def test_an_affine_fit_to_points_along_a_line_stays_finite():
     f = RigidFilter(first, np.zeros(5, int), threshold=3.0)
     out = f.step(np.vstack([Q, [[np.nan, np.nan]]]), np.array([True, True, True, True, False]))  # the plain affine fit: 27 px off
     np.testing.assert_allclose(out.points[4], [28.0, 39.0], atol=1.0)
+
+
+def test_an_object_trackers_goal_on_no_backward_object_is_lost():
+    """The object tracker's goal for an object passes where it lies on an object that the demo played backward finds
+    (any of its draws' masks); where it lies on none, that object's points are lost, and keep the selection's motion."""
+    from p2r_ros.core.demo import _goal_lost
+
+    first = np.zeros((20, 20), bool)
+    first[5:10, 5:10] = True
+    goal = np.array([[6.0, 6.0], [7.0, 7.0], [15.0, 15.0], [16.0, 16.0], [8.0, 8.0]])
+    group = np.array([0, 0, 1, 1, 2])
+    assert _goal_lost((first,), goal, group).tolist() == [False, False, True, True, False]
+    second = np.zeros((20, 20), bool)
+    second[14:18, 14:18] = True
+    assert not _goal_lost((first, second), goal, group).any()
+    assert not _goal_lost((), goal, group).any()  # no backward check made (no rigid object): nothing to go by
+
+
+def test_each_draw_of_the_rigid_search_is_its_own_and_repeats():
+    """``find_objects``' draw seeds its RANSAC: the same draw gives the same objects, and the synthetic object is
+    found whatever the draw."""
+    from p2r_ros.core.demo import _find_objects, _object_tracks
+
+    frames, truth = episode((30.0, 40.0), (80.0, 50.0), n=20)
+    cfg = scorer_config(grid_size=20)
+    tracked = _object_tracks(frames, cfg)
+    runs = [_find_objects(frames, tracked, cfg, d)[0] for d in (0, 1, 0)]
+    np.testing.assert_array_equal(runs[0].group, runs[2].group)
+    for objects in runs:
+        first = tracked[0][objects.group >= 0]
+        x, y = first[:, 0] - truth[0, 0], first[:, 1] - truth[0, 1]
+        assert len(first) >= 10 and ((x >= -1) & (x < 29) & (y >= -1) & (y < 29)).mean() >= 0.9

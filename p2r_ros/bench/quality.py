@@ -34,6 +34,9 @@ METHODS: dict[str, tuple[str, dict[str, Any], str]] = {
             'placed at the start, sift within one camera and descriptors across cameras, goal distance)'),
     'p2r_lk': ('p2r', {'tracker': 'lk', 'object_tracker': 'none'}, 'P2R with the Lucas-Kanade tracker alone, '
                'without the object tracker (the fast option)'),
+    'p2r_draws': ('p2r', {'rigid_draws': 4, 'object_goal_check': True}, 'P2R with the rigid selection\'s search '
+                  'drawn again while it keeps nothing, up to 4 times, and the object tracker\'s goal checked against '
+                  'the demo played backward (rigid_draws 4, object_goal_check)'),
     'p2r_ptrack': ('p2r', {'tracker': 'ptrack'}, 'P2R with the ptrack tracker (trained here: p2r-train tracker)'),
     'p2r_3d': ('p2r', {'point_dims': 'auto'}, 'P2R with 3-D points (metres) and the rollout\'s rigid filter'),
     'p2r_motion': ('p2r', {'point_selection': 'motion', 'departure_check': False}, 'P2R keeping the moving tracks '

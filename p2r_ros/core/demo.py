@@ -251,8 +251,11 @@ class SeedSelection:
         group: ``(N,) int`` the object each kept seed lies on (0, 1, ...; -1 for others), or None
             when the selection does not know objects (``point_selection: motion``).
         tracks_3d: ``(H, N, 3)`` metres where the selection knows them (NaN elsewhere), or None.
-        held_groups: the groups that the object tracker held still in the demo (:func:`_held_still`): it cannot
-            follow them from these points, and leaves them to the point tracker in the rollouts too.
+        held_groups: the groups that the object tracker held still in the demo (:func:`_held_still`), or whose
+            goal it put where the demo played backward finds no object (``object_goal_check``): it cannot follow them
+            from these points, and leaves them to the point tracker in the rollouts too.
+        backward_found: the rigid selection's backward check, ``(H, W) bool`` each: where the demo played
+            backward finds objects in the last frame, one mask per backward draw made.
     """
 
     seeds: np.ndarray
@@ -263,6 +266,7 @@ class SeedSelection:
     group: np.ndarray | None = None
     tracks_3d: np.ndarray | None = None
     held_groups: tuple[int, ...] = ()
+    backward_found: tuple[np.ndarray, ...] = ()
 
 
 def changed_region(frames: Sequence[Frame], config: Any) -> np.ndarray:
@@ -429,7 +433,13 @@ def _objects_tracked(frames: Sequence[Frame], sel: SeedSelection, config: Any) -
         held = _held_still(sel.tracks_3d[:, idx], tracks_3d, sel.group[idx])
     else:
         held = _held_still(None, tracks, sel.group[idx], least=config.min_motion_px)
-    if held.any():  # the fit held still an object that the selection saw move: its motion's tracks stay
+    lost = np.zeros_like(held)
+    if config.object_goal_check:
+        lost = _goal_lost(sel.backward_found, tracks[-1], sel.group[idx]) & ~held
+    if lost.any():
+        sel.counts['object_tracker_lost_goal'] = int(lost.sum())
+        held |= lost
+    if held.any():  # the fit held still (or lost) an object that the selection saw move: its motion's tracks stay
         tracks[:, held], visible[:, held] = sel.tracks[:, idx[held]], sel.visible[:, idx[held]]
         if sel.tracks_3d is not None:
             tracks_3d[:, held] = sel.tracks_3d[:, idx[held]]
@@ -473,6 +483,21 @@ def _held_still(selected: np.ndarray | None, tracked: np.ndarray, group: np.ndar
         if np.isfinite(bound) and np.isfinite(fitted) and fitted < bound:
             held |= m
     return held
+
+
+def _goal_lost(found: Sequence[np.ndarray], goal: np.ndarray, group: np.ndarray) -> np.ndarray:
+    """``(n,) bool``: the points of each object whose goal by the object tracker (``goal``, ``(n, 2)`` pixels in the
+    last frame) fails the backward check that the rigid selection's motion passed: it lies on none of the objects
+    that the demo played backward finds (``found``, one mask per backward draw). Tier A's door, second demo: the
+    fit lost the door in its swing and put its goal 40 px from the truth, the selection's motion 11 px."""
+    lost = np.zeros(len(group), bool)
+    if not len(found):
+        return lost
+    for g in np.unique(group):
+        m = group == g
+        if not any(mask_at(f, goal[m]).mean() >= MIN_BACKWARD_AGREEMENT for f in found):
+            lost |= m
+    return lost
 
 
 #: The departure selection is used when it keeps at least this many points.
@@ -529,11 +554,10 @@ def _tracked_seeds(frames: Sequence[Frame], config: Any) -> tuple[np.ndarray, np
     return seeds, tracks, visible
 
 
-def _find_objects(frames: Sequence[Frame], config: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, Any, dict[str, int]]:
-    """Seeds (the grid and dense seeds where the scene changed), their occlusion-aware tracks and
-    visibility, the rigid objects among them (:func:`p2r_ros.core.objects.find_objects`) and counts."""
-    from p2r_ros.core.objects import find_objects
-
+def _object_tracks(frames: Sequence[Frame], config: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, list, np.ndarray,
+                                                                   dict[str, int]]:
+    """What the rigid search works on: seeds (the grid and dense seeds where the scene changed), their
+    occlusion-aware tracks and visibility, the track sets that propose motions, the seeds on the agent, and counts."""
     seeds, tracks, visible = _tracked_seeds(frames, config)
     masks = [f.agent_mask for f in frames]
     have_masks = _uses_masks(masks, config)
@@ -546,11 +570,19 @@ def _find_objects(frames: Sequence[Frame], config: Any) -> tuple[np.ndarray, np.
         agent = mask_at(dilate_mask(masks[0], config.agent_mask_dilate_px), seeds)
     else:
         agent = _moves_early(np.linalg.norm(tracks - tracks[0:1], axis=2), config)
-    objects = find_objects(frames, seeds, tracks, visible, agent, config, proposals=proposals)
     counts = {'seeded': int(len(seeds)), 'dense_seeds': int(len(seeds) - config.grid_size ** 2),
-              'dropped_agent': int(agent.sum()),
-              **{f'rigid_{k}': v for k, v in objects.counts.items()}, 'agent_from_masks': int(have_masks)}
-    return seeds, tracks, visible, objects, counts
+              'dropped_agent': int(agent.sum()), 'agent_from_masks': int(have_masks)}
+    return seeds, tracks, visible, proposals, agent, counts
+
+
+def _find_objects(frames: Sequence[Frame], tracked: tuple, config: Any, draw: int) -> tuple[Any, dict[str, int]]:
+    """The rigid objects among the tracks of :func:`_object_tracks` (``tracked``), found with RANSAC draw ``draw``
+    (:func:`p2r_ros.core.objects.find_objects`), and counts."""
+    from p2r_ros.core.objects import find_objects
+
+    seeds, tracks, visible, proposals, agent, counts = tracked
+    objects = find_objects(frames, seeds, tracks, visible, agent, config, proposals=proposals, draw=draw)
+    return objects, {**counts, **{f'rigid_{k}': v for k, v in objects.counts.items()}}
 
 
 #: A rigid object passes the backward check when this share of its points, where its motion puts
@@ -565,24 +597,44 @@ def _rigid_selection(frames: Sequence[Frame], config: Any) -> SeedSelection:
     at the end) is wrong although its points are right. Played backward, the demo starts from that
     goal: the objects found that way lie, in the demo's last frame, where the forward motion must
     have put its points. An object whose goal is not there (:data:`MIN_BACKWARD_AGREEMENT`) is dropped.
+
+    Whether one RANSAC draw finds an object that the arm covered for a while is luck (tier A's door: one draw in
+    six, in two demos of three), so the search can be drawn again, on the same tracks, while it keeps nothing, up to
+    ``rigid_draws`` times (1 by default: the door's right points rank worse, docs/benchmark_findings.md). An object passes the backward check when the demo played backward finds it in any of as
+    many draws (made only as they are needed).
     """
-    seeds, tracks, visible, objects, counts = _find_objects(frames, config)
-    keep = objects.group >= 0
-    if keep.any():
-        back_seeds, _, _, back, _ = _find_objects(frames[::-1], config)
-        h, w = frames[0].size
-        found = np.zeros((h, w), np.uint8)
-        pts = np.rint(back_seeds[back.group >= 0]).astype(int)
-        found[np.clip(pts[:, 1], 0, h - 1), np.clip(pts[:, 0], 0, w - 1)] = 1
-        reach = max(1, int(np.ceil(w / config.grid_size)))
-        found = cv2.dilate(found, np.ones((2 * reach + 1, 2 * reach + 1), np.uint8)) > 0
-        rejected = 0
-        for g in np.unique(objects.group[keep]):
-            members = objects.group == g
-            if mask_at(found, objects.tracks_2d[-1, members]).mean() < MIN_BACKWARD_AGREEMENT:
-                keep &= ~members
-                rejected += 1
-        counts['rigid_backward_rejected'] = rejected
+    h, w = frames[0].size
+    forward = _object_tracks(frames, config)
+    seeds, tracks, visible = forward[:3]
+    reach = max(1, int(np.ceil(w / config.grid_size)))
+    backward: list = []  # the backward tracks, then where each backward draw finds objects in the last frame
+
+    def found_backward(draw: int) -> np.ndarray:
+        if not backward:
+            backward.append(_object_tracks(frames[::-1], config))
+        while len(backward) <= draw + 1:
+            back, _ = _find_objects(frames[::-1], backward[0], config, len(backward) - 1)
+            found = np.zeros((h, w), np.uint8)
+            pts = np.rint(backward[0][0][back.group >= 0]).astype(int)
+            found[np.clip(pts[:, 1], 0, h - 1), np.clip(pts[:, 0], 0, w - 1)] = 1
+            backward.append(cv2.dilate(found, np.ones((2 * reach + 1, 2 * reach + 1), np.uint8)) > 0)
+        return backward[draw + 1]
+
+    for draw in range(config.rigid_draws):
+        objects, counts = _find_objects(frames, forward, config, draw)
+        keep = objects.group >= 0
+        if keep.any():
+            rejected = 0
+            for g in np.unique(objects.group[keep]):
+                members = objects.group == g
+                goal = objects.tracks_2d[-1, members]
+                if not any(mask_at(found_backward(d), goal).mean() >= MIN_BACKWARD_AGREEMENT
+                           for d in range(config.rigid_draws)):
+                    keep &= ~members
+                    rejected += 1
+            counts['rigid_backward_rejected'] = rejected
+        if keep.any():
+            break
     for g in np.unique(objects.group[keep]):
         members = np.flatnonzero(keep & (objects.group == g))
         keep[np.setdiff1d(members, members[_spread(seeds[members], config.max_demo_points)])] = False
@@ -590,7 +642,9 @@ def _rigid_selection(frames: Sequence[Frame], config: Any) -> SeedSelection:
     out_tracks = np.where(keep[None, :, None], objects.tracks_2d, tracks).astype(np.float32)
     out_visible = np.where(keep[None, :], objects.visible, visible)
     counts['kept'] = int(keep.sum())
-    return SeedSelection(seeds, out_tracks, out_visible, keep, counts, group=group, tracks_3d=objects.tracks_3d)
+    counts['rigid_draws'] = draw + 1
+    return SeedSelection(seeds, out_tracks, out_visible, keep, counts, group=group, tracks_3d=objects.tracks_3d,
+                         backward_found=tuple(backward[1:]))
 
 
 def prepare_demo(frames: Sequence[Frame], config: Any, *, source: dict[str, Any] | None = None) -> DemoTracks:

@@ -263,8 +263,8 @@ def _align_frame(depth: np.ndarray, normals: np.ndarray, X0: np.ndarray, normals
 
 
 def refine_motion(frames: Sequence[Frame], X0: np.ndarray, normals0: np.ndarray, measured: np.ndarray,
-                  covered: list, R: np.ndarray, t: np.ndarray, config: Any, *, iterations: int = 10
-                  ) -> tuple[np.ndarray, np.ndarray]:
+                  covered: list, R: np.ndarray, t: np.ndarray, config: Any, *, iterations: int = 10,
+                  normals: Sequence[np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """An object's motion through the demo, fitted frame by frame to the depth and the tracks.
 
     Each frame starts from the previous frame's motion, moved by the starting motion's change
@@ -280,6 +280,7 @@ def refine_motion(frames: Sequence[Frame], X0: np.ndarray, normals0: np.ndarray,
         measured: ``(H, m, 3)`` tracked 3-D positions (NaN where not seen).
         covered: per frame, ``(H, W) bool`` agent pixels or None.
         R, t: ``(H, 3, 3)``, ``(H, 3)`` the starting motion (frame 0, and the frame-to-frame changes).
+        normals: each frame's :func:`normal_map`, where the caller has them (else made here).
 
     Returns:
         The refined ``R``, ``t``.
@@ -296,14 +297,15 @@ def refine_motion(frames: Sequence[Frame], X0: np.ndarray, normals0: np.ndarray,
         dR = R0[f] @ R0[f - 1].T
         Ri, ti = dR @ R[f - 1], dR @ (t[f - 1] - t0[f - 1]) + t0[f]
         depth = frames[f].depth
-        R[f], t[f] = _align_frame(depth, normal_map(depth, K), X0, normals0, measured[f], covered[f], Ri, ti, K,
+        n_f = normal_map(depth, K) if normals is None else normals[f]
+        R[f], t[f] = _align_frame(depth, n_f, X0, normals0, measured[f], covered[f], Ri, ti, K,
                                   tol, lo, hi, iterations)
     return R, t
 
 
 def find_objects(frames: Sequence[Frame], seeds: np.ndarray, tracks: np.ndarray, visible: np.ndarray,
-                 agent: np.ndarray, config: Any, *, proposals: list[tuple[np.ndarray, np.ndarray]] | None = None
-                 ) -> ObjectMotions:
+                 agent: np.ndarray, config: Any, *, proposals: list[tuple[np.ndarray, np.ndarray]] | None = None,
+                 draw: int = 0) -> ObjectMotions:
     """Find the rigidly moving objects of an RGB-D demo and which seeds lie on them.
 
     Args:
@@ -313,6 +315,7 @@ def find_objects(frames: Sequence[Frame], seeds: np.ndarray, tracks: np.ndarray,
         agent: ``(N,) bool`` seeds on the agent, never members.
         proposals: track sets ``[(tracks, visible), ...]`` whose coherent motions are tried as objects
             (default: ``tracks`` alone); every verdict is on ``tracks``.
+        draw: the seed of the RANSAC's random draw (:func:`_dominant_motion`).
         config: the scorer's options (``min_motion_px``, ``min_depth_m``, ``max_depth_m``,
             ``depth_tolerance_m``, ``agent_mask_dilate_px``).
     """
@@ -358,10 +361,11 @@ def find_objects(frames: Sequence[Frame], seeds: np.ndarray, tracks: np.ndarray,
     regions = surface_regions(frames[0], config)
     seed_region = regions[np.clip(np.rint(seeds[:, 1]).astype(int), 0, regions.shape[0] - 1),
                           np.clip(np.rint(seeds[:, 0]).astype(int), 0, regions.shape[1] - 1)]
-    normals0 = normal_map(frames[0].depth, K)
+    normals = [normal_map(f.depth, K) for f in frames]
+    normals0 = normals[0]
     n0 = normals0[np.clip(np.rint(seeds[:, 1]).astype(int), 0, normals0.shape[0] - 1),
                   np.clip(np.rint(seeds[:, 0]).astype(int), 0, normals0.shape[1] - 1)]
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(draw)
     lost = 0
     sets = [(X, ok, candidates)]
     for tr, vi in (proposals or [])[1:]:
@@ -378,7 +382,8 @@ def find_objects(frames: Sequence[Frame], seeds: np.ndarray, tracks: np.ndarray,
             R, t, _ = _fit_per_frame(Xs, oks, members, fit_threshold)
             joined = np.zeros(N, bool)
             for _ in range(2):  # fit the motion to the members, then take the members of that motion
-                R, t = refine_motion(frames, X0[members], n0[members], Xs[:, members], covered, R, t, config)
+                R, t = refine_motion(frames, X0[members], n0[members], Xs[:, members], covered, R, t, config,
+                                     normals=normals)
                 joined = _members(frames, X0, tracks, visible, covered, usable & (group < 0), tol, K, config, R, t,
                                   static, raw_static_err, seed_region)
                 if joined.sum() < MIN_MEMBERS:
