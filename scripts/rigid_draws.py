@@ -16,21 +16,18 @@ import multiprocessing as mp
 import sys
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 
 def _demo(args: tuple[str, int]) -> tuple[str, list[tuple[int, int]]]:
     from p2r_ros.bench.points import _load
     from p2r_ros.config import scorer_config
-    from p2r_ros.core.demo import MIN_BACKWARD_AGREEMENT, _find_objects, _object_tracks
+    from p2r_ros.core.demo import MIN_BACKWARD_AGREEMENT, _find_objects, _object_tracks, _backward_objects_mask
     from p2r_ros.core.track import mask_at
 
     path, draws = args
     frames, truth = _load(Path(path))
     config = scorer_config()
-    h, w = frames[0].size
-    reach = max(1, int(np.ceil(w / config.grid_size)))
     forward, backward = _object_tracks(frames, config), None
     row = []
     for draw in range(draws):
@@ -38,11 +35,7 @@ def _demo(args: tuple[str, int]) -> tuple[str, list[tuple[int, int]]]:
         keep = objects.group >= 0
         if keep.any():
             backward = backward or _object_tracks(frames[::-1], config)
-            back, _ = _find_objects(frames[::-1], backward, config, draw)
-            found = np.zeros((h, w), np.uint8)
-            pts = np.rint(backward[0][back.group >= 0]).astype(int)
-            found[np.clip(pts[:, 1], 0, h - 1), np.clip(pts[:, 0], 0, w - 1)] = 1
-            found = cv2.dilate(found, np.ones((2 * reach + 1, 2 * reach + 1), np.uint8)) > 0
+            found = _backward_objects_mask(frames[::-1], backward, config, draw)
             for g in np.unique(objects.group[keep]):
                 members = objects.group == g
                 if mask_at(found, objects.tracks_2d[-1, members]).mean() < MIN_BACKWARD_AGREEMENT:

@@ -590,6 +590,19 @@ def _find_objects(frames: Sequence[Frame], tracked: tuple, config: Any, draw: in
 MIN_BACKWARD_AGREEMENT = 0.5
 
 
+def _backward_objects_mask(backward: Sequence[Frame], tracked: tuple, config: Any, draw: int) -> np.ndarray:
+    """``(H, W) bool``: where draw ``draw`` of the rigid search on the demo played backward (``backward``, with the
+    tracks of :func:`_object_tracks` on it) finds objects in its first frame, the demo's last: its members' seeds,
+    dilated by a seed-grid step."""
+    h, w = backward[0].size
+    back, _ = _find_objects(backward, tracked, config, draw)
+    found = np.zeros((h, w), np.uint8)
+    pts = np.rint(tracked[0][back.group >= 0]).astype(int)
+    found[np.clip(pts[:, 1], 0, h - 1), np.clip(pts[:, 0], 0, w - 1)] = 1
+    reach = max(1, int(np.ceil(w / config.grid_size)))
+    return cv2.dilate(found, np.ones((2 * reach + 1, 2 * reach + 1), np.uint8)) > 0
+
+
 def _rigid_selection(frames: Sequence[Frame], config: Any) -> SeedSelection:
     """The points on the demo's rigid objects, each object checked against the demo played backward.
 
@@ -599,25 +612,20 @@ def _rigid_selection(frames: Sequence[Frame], config: Any) -> SeedSelection:
     have put its points. An object whose goal is not there (:data:`MIN_BACKWARD_AGREEMENT`) is dropped.
 
     Whether one RANSAC draw finds an object that the arm covered for a while is luck (tier A's door: one draw in
-    six, in two demos of three), so the search can be drawn again, on the same tracks, while it keeps nothing, up to
-    ``rigid_draws`` times (1 by default: the door's right points rank worse, docs/benchmark_findings.md). An object passes the backward check when the demo played backward finds it in any of as
-    many draws (made only as they are needed).
+    six, in two demos of three), so the search can be drawn again, on the same tracks, while it keeps nothing, up
+    to ``rigid_draws`` times (1 by default: the door's right points rank worse, docs/benchmark_findings.md). An
+    object passes the backward check when the demo played backward finds it in any of as many draws (made only as
+    they are needed).
     """
-    h, w = frames[0].size
     forward = _object_tracks(frames, config)
     seeds, tracks, visible = forward[:3]
-    reach = max(1, int(np.ceil(w / config.grid_size)))
     backward: list = []  # the backward tracks, then where each backward draw finds objects in the last frame
 
     def found_backward(draw: int) -> np.ndarray:
         if not backward:
             backward.append(_object_tracks(frames[::-1], config))
         while len(backward) <= draw + 1:
-            back, _ = _find_objects(frames[::-1], backward[0], config, len(backward) - 1)
-            found = np.zeros((h, w), np.uint8)
-            pts = np.rint(backward[0][0][back.group >= 0]).astype(int)
-            found[np.clip(pts[:, 1], 0, h - 1), np.clip(pts[:, 0], 0, w - 1)] = 1
-            backward.append(cv2.dilate(found, np.ones((2 * reach + 1, 2 * reach + 1), np.uint8)) > 0)
+            backward.append(_backward_objects_mask(frames[::-1], backward[0], config, len(backward) - 1))
         return backward[draw + 1]
 
     for draw in range(config.rigid_draws):
