@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
         c = prepared.counts
         rows = [('the motion', sel.tracks), ('the object tracker', fitted.tracks), ('prepared', prepared.tracks)]
         print(f'{path}: {len(idx)} points, {sel.counts["rigid_draws"]} draw(s); goal / all frames (px): '
-              + ', '.join(f'{name} {error(t)[0]:.1f} / {error(t)[1]:.1f}' for name, t in rows)
+              + ', '.join('{} {:.1f} / {:.1f}'.format(name, *error(t)) for name, t in rows)
               + f' (held still {c.get("object_tracker_held_still", 0)}, of them goal lost '
               f'{c.get("object_tracker_lost_goal", 0)})')
     return 0

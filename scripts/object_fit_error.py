@@ -3,8 +3,8 @@
     python scripts/object_fit_error.py .cache/bench/tierA/drawer-open-v3/demo_0[012]
 
 For each demo bag (recorded by ``p2r-sim`` with ground truth): the points the rigid search finds on its
-objects (the draw that finds the most, before the backward check), and at eleven frames spread over the demo the median distance of their tracks from the true ones
-(px at 256x256), the share of them that the truth shows visible, and their true displacement from the first
+objects (the draw that finds the most, before the backward check), and at eleven frames spread over the demo
+the median distance of their tracks from the true ones (px at 256x256), the share of them that the truth shows visible, and their true displacement from the first
 frame. A diagnostic of where an object's fitted motion leaves the object (docs/benchmark_findings.md).
 """
 
@@ -24,7 +24,7 @@ def main(paths: list[str]) -> int:
     for path in paths:
         frames, truth = _load(path)
         tracked = _object_tracks(frames, config)
-        seeds = tracked[0]
+        seeds = tracked.seeds
         # The draw of the search that finds the most object points (before the backward check).
         objects = max((_find_objects(frames, tracked, config, d)[0] for d in range(config.rigid_draws)),
                       key=lambda o: int((o.group >= 0).sum()))

@@ -22,8 +22,7 @@ import numpy as np
 def _demo(args: tuple[str, int]) -> tuple[str, list[tuple[int, int]]]:
     from p2r_ros.bench.points import _load
     from p2r_ros.config import scorer_config
-    from p2r_ros.core.demo import MIN_BACKWARD_AGREEMENT, _find_objects, _object_tracks, _backward_objects_mask
-    from p2r_ros.core.track import mask_at
+    from p2r_ros.core.demo import _backward_objects_mask, _find_objects, _object_tracks, _off_backward_objects
 
     path, draws = args
     frames, truth = _load(Path(path))
@@ -36,11 +35,9 @@ def _demo(args: tuple[str, int]) -> tuple[str, list[tuple[int, int]]]:
         if keep.any():
             backward = backward or _object_tracks(frames[::-1], config)
             found = _backward_objects_mask(frames[::-1], backward, config, draw)
-            for g in np.unique(objects.group[keep]):
-                members = objects.group == g
-                if mask_at(found, objects.tracks_2d[-1, members]).mean() < MIN_BACKWARD_AGREEMENT:
-                    keep &= ~members
-        kept = forward[0][keep]
+            idx = np.flatnonzero(keep)
+            keep[idx] = ~_off_backward_objects((found,), objects.tracks_2d[-1, idx], objects.group[idx])
+        kept = forward.seeds[keep]
         on = int(np.isin(truth.body_at(kept), truth.moved_bodies).sum()) if len(kept) else 0
         row.append((on, int(keep.sum())))
     return path, row

@@ -129,17 +129,17 @@ def test_an_affine_fit_to_points_along_a_line_stays_finite():
 def test_an_object_trackers_goal_on_no_backward_object_is_lost():
     """The object tracker's goal for an object passes where it lies on an object that the demo played backward finds
     (any of its draws' masks); where it lies on none, that object's points are lost, and keep the selection's motion."""
-    from p2r_ros.core.demo import _goal_lost
+    from p2r_ros.core.demo import _off_backward_objects
 
     first = np.zeros((20, 20), bool)
     first[5:10, 5:10] = True
     goal = np.array([[6.0, 6.0], [7.0, 7.0], [15.0, 15.0], [16.0, 16.0], [8.0, 8.0]])
     group = np.array([0, 0, 1, 1, 2])
-    assert _goal_lost((first,), goal, group).tolist() == [False, False, True, True, False]
+    assert _off_backward_objects((first,), goal, group).tolist() == [False, False, True, True, False]
     second = np.zeros((20, 20), bool)
     second[14:18, 14:18] = True
-    assert not _goal_lost((first, second), goal, group).any()
-    assert not _goal_lost((), goal, group).any()  # no backward check made (no rigid object): nothing to go by
+    assert not _off_backward_objects((first, second), goal, group).any()
+    assert not _off_backward_objects((), goal, group).any()  # no backward check made (no rigid object): nothing to go by
 
 
 def test_each_draw_of_the_rigid_search_is_its_own_and_repeats():
@@ -153,6 +153,6 @@ def test_each_draw_of_the_rigid_search_is_its_own_and_repeats():
     runs = [_find_objects(frames, tracked, cfg, d)[0] for d in (0, 1, 0)]
     np.testing.assert_array_equal(runs[0].group, runs[2].group)
     for objects in runs:
-        first = tracked[0][objects.group >= 0]
+        first = tracked.seeds[objects.group >= 0]
         x, y = first[:, 0] - truth[0, 0], first[:, 1] - truth[0, 1]
         assert len(first) >= 10 and ((x >= -1) & (x < 29) & (y >= -1) & (y < 29)).mean() >= 0.9

@@ -12,7 +12,7 @@ import zipfile
 import zlib
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, NamedTuple, Sequence
 
 import cv2
 import numpy as np
@@ -435,7 +435,7 @@ def _objects_tracked(frames: Sequence[Frame], sel: SeedSelection, config: Any) -
         held = _held_still(None, tracks, sel.group[idx], least=config.min_motion_px)
     lost = np.zeros_like(held)
     if config.object_goal_check:
-        lost = _goal_lost(sel.backward_found, tracks[-1], sel.group[idx]) & ~held
+        lost = _off_backward_objects(sel.backward_found, tracks[-1], sel.group[idx]) & ~held
     if lost.any():
         sel.counts['object_tracker_lost_goal'] = int(lost.sum())
         held |= lost
@@ -485,19 +485,20 @@ def _held_still(selected: np.ndarray | None, tracked: np.ndarray, group: np.ndar
     return held
 
 
-def _goal_lost(found: Sequence[np.ndarray], goal: np.ndarray, group: np.ndarray) -> np.ndarray:
-    """``(n,) bool``: the points of each object whose goal by the object tracker (``goal``, ``(n, 2)`` pixels in the
-    last frame) fails the backward check that the rigid selection's motion passed: it lies on none of the objects
-    that the demo played backward finds (``found``, one mask per backward draw). Tier A's door, second demo: the
-    fit lost the door in its swing and put its goal 40 px from the truth, the selection's motion 11 px."""
-    lost = np.zeros(len(group), bool)
+def _off_backward_objects(found: Sequence[np.ndarray], goal: np.ndarray, group: np.ndarray) -> np.ndarray:
+    """``(n,) bool``: the points of each object that fails the backward check: its goal (``goal``, ``(n, 2)`` pixels in
+    the demo's last frame) lies on none of the objects that the demo played backward finds (``found``, one mask per
+    backward draw; :data:`MIN_BACKWARD_AGREEMENT` of its points on one). The rigid selection's motions are checked so,
+    and with ``object_goal_check`` the object tracker's goals too (tier A's door, second demo: the fit lost the door
+    in its swing and put its goal 40 px from the truth, the selection's motion 11 px). No masks: none fails."""
+    off = np.zeros(len(group), bool)
     if not len(found):
-        return lost
+        return off
     for g in np.unique(group):
         m = group == g
         if not any(mask_at(f, goal[m]).mean() >= MIN_BACKWARD_AGREEMENT for f in found):
-            lost |= m
-    return lost
+            off |= m
+    return off
 
 
 #: The departure selection is used when it keeps at least this many points.
@@ -554,8 +555,18 @@ def _tracked_seeds(frames: Sequence[Frame], config: Any) -> tuple[np.ndarray, np
     return seeds, tracks, visible
 
 
-def _object_tracks(frames: Sequence[Frame], config: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, list, np.ndarray,
-                                                                   dict[str, int]]:
+class ObjectTracks(NamedTuple):
+    """What the rigid search works on (:func:`_object_tracks`)."""
+
+    seeds: np.ndarray  #: ``(N, 2)`` the grid and dense seeds where the scene changed
+    tracks: np.ndarray  #: ``(H, N, 2)`` their occlusion-aware tracks ...
+    visible: np.ndarray  #: ``(H, N) bool`` ... and visibility
+    proposals: list  #: the track sets ``[(tracks, visible), ...]`` that propose motions
+    agent: np.ndarray  #: ``(N,) bool`` the seeds on the agent
+    counts: dict[str, int]
+
+
+def _object_tracks(frames: Sequence[Frame], config: Any) -> ObjectTracks:
     """What the rigid search works on: seeds (the grid and dense seeds where the scene changed), their
     occlusion-aware tracks and visibility, the track sets that propose motions, the seeds on the agent, and counts."""
     seeds, tracks, visible = _tracked_seeds(frames, config)
@@ -572,10 +583,11 @@ def _object_tracks(frames: Sequence[Frame], config: Any) -> tuple[np.ndarray, np
         agent = _moves_early(np.linalg.norm(tracks - tracks[0:1], axis=2), config)
     counts = {'seeded': int(len(seeds)), 'dense_seeds': int(len(seeds) - config.grid_size ** 2),
               'dropped_agent': int(agent.sum()), 'agent_from_masks': int(have_masks)}
-    return seeds, tracks, visible, proposals, agent, counts
+    return ObjectTracks(seeds, tracks, visible, proposals, agent, counts)
 
 
-def _find_objects(frames: Sequence[Frame], tracked: tuple, config: Any, draw: int) -> tuple[Any, dict[str, int]]:
+def _find_objects(frames: Sequence[Frame], tracked: ObjectTracks, config: Any, draw: int
+                  ) -> tuple[Any, dict[str, int]]:
     """The rigid objects among the tracks of :func:`_object_tracks` (``tracked``), found with RANSAC draw ``draw``
     (:func:`p2r_ros.core.objects.find_objects`), and counts."""
     from p2r_ros.core.objects import find_objects
@@ -590,14 +602,14 @@ def _find_objects(frames: Sequence[Frame], tracked: tuple, config: Any, draw: in
 MIN_BACKWARD_AGREEMENT = 0.5
 
 
-def _backward_objects_mask(backward: Sequence[Frame], tracked: tuple, config: Any, draw: int) -> np.ndarray:
+def _backward_objects_mask(backward: Sequence[Frame], tracked: ObjectTracks, config: Any, draw: int) -> np.ndarray:
     """``(H, W) bool``: where draw ``draw`` of the rigid search on the demo played backward (``backward``, with the
     tracks of :func:`_object_tracks` on it) finds objects in its first frame, the demo's last: its members' seeds,
     dilated by a seed-grid step."""
     h, w = backward[0].size
     back, _ = _find_objects(backward, tracked, config, draw)
     found = np.zeros((h, w), np.uint8)
-    pts = np.rint(tracked[0][back.group >= 0]).astype(int)
+    pts = np.rint(tracked.seeds[back.group >= 0]).astype(int)
     found[np.clip(pts[:, 1], 0, h - 1), np.clip(pts[:, 0], 0, w - 1)] = 1
     reach = max(1, int(np.ceil(w / config.grid_size)))
     return cv2.dilate(found, np.ones((2 * reach + 1, 2 * reach + 1), np.uint8)) > 0
@@ -618,29 +630,32 @@ def _rigid_selection(frames: Sequence[Frame], config: Any) -> SeedSelection:
     they are needed).
     """
     forward = _object_tracks(frames, config)
-    seeds, tracks, visible = forward[:3]
-    backward: list = []  # the backward tracks, then where each backward draw finds objects in the last frame
+    seeds, tracks, visible = forward.seeds, forward.tracks, forward.visible
+    backward = frames[::-1]
+    back_tracks: list[ObjectTracks] = []  # made once, when a draw first keeps an object
+    found: list[np.ndarray] = []  # where each backward draw finds objects in the demo's last frame
 
-    def found_backward(draw: int) -> np.ndarray:
-        if not backward:
-            backward.append(_object_tracks(frames[::-1], config))
-        while len(backward) <= draw + 1:
-            backward.append(_backward_objects_mask(frames[::-1], backward[0], config, len(backward) - 1))
-        return backward[draw + 1]
+    def found_by(draw: int) -> np.ndarray:
+        if not back_tracks:
+            back_tracks.append(_object_tracks(backward, config))
+        while len(found) <= draw:
+            found.append(_backward_objects_mask(backward, back_tracks[0], config, len(found)))
+        return found[draw]
 
     for draw in range(config.rigid_draws):
         objects, counts = _find_objects(frames, forward, config, draw)
         keep = objects.group >= 0
         if keep.any():
-            rejected = 0
-            for g in np.unique(objects.group[keep]):
-                members = objects.group == g
-                goal = objects.tracks_2d[-1, members]
-                if not any(mask_at(found_backward(d), goal).mean() >= MIN_BACKWARD_AGREEMENT
-                           for d in range(config.rigid_draws)):
-                    keep &= ~members
-                    rejected += 1
-            counts['rigid_backward_rejected'] = rejected
+            # An object passes on the first backward draw that finds it; the next draw is made for those left.
+            failing = keep.copy()
+            for back_draw in range(config.rigid_draws):
+                if not failing.any():
+                    break
+                idx = np.flatnonzero(failing)
+                failing[idx] = _off_backward_objects((found_by(back_draw),), objects.tracks_2d[-1, idx],
+                                                     objects.group[idx])
+            keep &= ~failing
+            counts['rigid_backward_rejected'] = len(np.unique(objects.group[failing]))
         if keep.any():
             break
     for g in np.unique(objects.group[keep]):
@@ -652,7 +667,7 @@ def _rigid_selection(frames: Sequence[Frame], config: Any) -> SeedSelection:
     counts['kept'] = int(keep.sum())
     counts['rigid_draws'] = draw + 1
     return SeedSelection(seeds, out_tracks, out_visible, keep, counts, group=group, tracks_3d=objects.tracks_3d,
-                         backward_found=tuple(backward[1:]))
+                         backward_found=tuple(found))
 
 
 def prepare_demo(frames: Sequence[Frame], config: Any, *, source: dict[str, Any] | None = None) -> DemoTracks:

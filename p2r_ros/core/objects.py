@@ -188,6 +188,19 @@ def normal_map(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     return n
 
 
+class _NormalMaps:
+    """Each frame's :func:`normal_map`, made when first asked for and kept: every refinement of one search
+    (:func:`refine_motion`) reads the same frames."""
+
+    def __init__(self, frames: Sequence[Frame], K: np.ndarray) -> None:
+        self._frames, self._K, self._maps = frames, K, {}
+
+    def __getitem__(self, f: int) -> np.ndarray:
+        if f not in self._maps:
+            self._maps[f] = normal_map(self._frames[f].depth, self._K)
+        return self._maps[f]
+
+
 def _skew(p: np.ndarray) -> np.ndarray:
     """``(n, 3, 3)`` cross-product matrices of ``(n, 3)`` vectors."""
     out = np.zeros((len(p), 3, 3))
@@ -264,7 +277,7 @@ def _align_frame(depth: np.ndarray, normals: np.ndarray, X0: np.ndarray, normals
 
 def refine_motion(frames: Sequence[Frame], X0: np.ndarray, normals0: np.ndarray, measured: np.ndarray,
                   covered: list, R: np.ndarray, t: np.ndarray, config: Any, *, iterations: int = 10,
-                  normals: Sequence[np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+                  normals: Sequence[np.ndarray] | _NormalMaps | None = None) -> tuple[np.ndarray, np.ndarray]:
     """An object's motion through the demo, fitted frame by frame to the depth and the tracks.
 
     Each frame starts from the previous frame's motion, moved by the starting motion's change
@@ -361,7 +374,7 @@ def find_objects(frames: Sequence[Frame], seeds: np.ndarray, tracks: np.ndarray,
     regions = surface_regions(frames[0], config)
     seed_region = regions[np.clip(np.rint(seeds[:, 1]).astype(int), 0, regions.shape[0] - 1),
                           np.clip(np.rint(seeds[:, 0]).astype(int), 0, regions.shape[1] - 1)]
-    normals = [normal_map(f.depth, K) for f in frames]
+    normals = _NormalMaps(frames, K)
     normals0 = normals[0]
     n0 = normals0[np.clip(np.rint(seeds[:, 1]).astype(int), 0, normals0.shape[0] - 1),
                   np.clip(np.rint(seeds[:, 0]).astype(int), 0, normals0.shape[1] - 1)]
